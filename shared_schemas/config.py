@@ -1,0 +1,202 @@
+"""Configuration of one chase environment, as it travels on the wire.
+
+Every constant of the task (paper Table 1, SPEC §2) lives in these models, so a
+trainer, a sim server and a report always agree on what a number means. Every
+field has a default: ``POST /v1/envs`` with ``{}`` gives the paper's setting.
+"""
+
+from __future__ import annotations
+
+from enum import StrEnum
+from typing import Annotated, Literal, Self
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+"""A float that refuses NaN and ±inf, so a bad number is a 422, not a crashed env."""
+
+
+class WireModel(BaseModel):
+    """Base of every model on the wire: unknown fields are errors, not silently dropped."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+
+class ScenarioName(StrEnum):
+    """Intruder behaviours of paper §5.3, plus ``custom``, ``mixed`` and ``any``."""
+
+    STRAIGHT = "straight"
+    ZIGZAG = "zigzag"
+    CIRCULAR = "circular"
+    SINUSOIDAL = "sinusoidal"
+    RANDOM = "random"
+    HIGH_SPEED = "high_speed"
+    VARYING_SPEED = "varying_speed"
+    OCCLUSION = "occlusion"
+    CUSTOM = "custom"
+    MIXED = "mixed"
+    ANY = "any"
+
+
+TRAINING_SCENARIOS: tuple[ScenarioName, ...] = (
+    ScenarioName.STRAIGHT,
+    ScenarioName.ZIGZAG,
+    ScenarioName.CIRCULAR,
+    ScenarioName.SINUSOIDAL,
+    ScenarioName.RANDOM,
+    ScenarioName.HIGH_SPEED,
+    ScenarioName.VARYING_SPEED,
+    ScenarioName.OCCLUSION,
+)
+"""The named behaviours ``any`` draws from, one per episode (paper §5.1)."""
+
+
+class Waypoint(WireModel):
+    """A timed point of a ``custom`` intruder path, world frame (x east, y north, z up)."""
+
+    t: FiniteFloat = Field(ge=0.0, description="time since episode start, s")
+    x: FiniteFloat = Field(ge=-1e5, le=1e5, description="m")
+    y: FiniteFloat = Field(ge=-1e5, le=1e5, description="m")
+    z: FiniteFloat = Field(ge=0.5, le=1e4, description="altitude above ground, m")
+
+
+def check_waypoints(waypoints: list[Waypoint]) -> list[Waypoint]:
+    """A custom path needs two points and strictly increasing times to interpolate."""
+    if len(waypoints) < 2:
+        raise ValueError("a custom path needs at least 2 waypoints")
+    times = [w.t for w in waypoints]
+    if any(b <= a for a, b in zip(times, times[1:], strict=False)):
+        raise ValueError("waypoint times must be strictly increasing")
+    return waypoints
+
+
+class CameraConfig(WireModel):
+    """The chaser's forward-looking pinhole camera (square pixels)."""
+
+    width: int = Field(640, ge=16, le=1920, description="image width, px")
+    height: int = Field(480, ge=16, le=1440, description="image height, px")
+    hfov_deg: FiniteFloat = Field(80.0, ge=20.0, le=150.0, description="horizontal FOV")
+    tilt_deg: FiniteFloat = Field(
+        0.0, ge=-60.0, le=60.0, description="camera pitch above the body's x axis"
+    )
+    renderer: Literal["tiny", "egl"] = Field(
+        "tiny",
+        description="TinyRenderer (CPU, always there) or EGL (needs libEGL; "
+        "faster from 320x240 up)",
+    )
+
+
+class RewardConfig(WireModel):
+    """Paper eq. (4)-(9) with Table 1's constants, defined exactly in SPEC §2.
+
+    Pixel distances are given at the reference resolution (640x480) and scaled
+    by the image diagonal when the camera uses another resolution.
+    """
+
+    alpha_track: FiniteFloat = 0.4
+    beta_align: FiniteFloat = 0.4
+    gamma_penalty: FiniteFloat = 0.2
+    align_best: FiniteFloat = Field(10.0, description="R_align at d = 0 px")
+    align_worst: FiniteFloat = Field(-150.0, description="R_align at d >= align_range_px")
+    align_range_px: FiniteFloat = Field(200.0, gt=0.0)
+    track_worst: FiniteFloat = Field(-100.0, description="R_track at perimeter 0")
+    track_best: FiniteFloat = Field(5.0, description="R_track at perimeter >= track_range_px")
+    track_range_px: FiniteFloat = Field(200.0, gt=0.0)
+    safety_distance_m: FiniteFloat = Field(2.0, ge=0.0)
+    too_close_penalty: FiniteFloat = Field(-50.0, description="rho_1, each step too close")
+    lost_penalty: FiniteFloat = Field(-250.0, description="rho_2, once, then terminate")
+    reference_width: int = Field(640, gt=0)
+    reference_height: int = Field(480, gt=0)
+
+
+class ActionLimits(WireModel):
+    """How the policy's [-1, 1]^4 maps onto the flight controller's setpoint."""
+
+    max_forward_mps: FiniteFloat = Field(15.0, gt=0.0, le=30.0)
+    max_lateral_mps: FiniteFloat = Field(6.0, gt=0.0, le=30.0)
+    max_vertical_mps: FiniteFloat = Field(3.0, gt=0.0, le=10.0)
+    max_yaw_rate_dps: FiniteFloat = Field(90.0, gt=0.0, le=360.0)
+    max_setpoint_change_mps: FiniteFloat = Field(
+        2.0,
+        gt=0.0,
+        le=30.0,
+        description="paper's (-2, 2) m/s clip: largest change of each velocity "
+        "setpoint component per control step",
+    )
+
+
+class SpawnConfig(WireModel):
+    """Where an episode starts: the intruder always in the chaser's view."""
+
+    min_distance_m: FiniteFloat = Field(8.0, ge=3.0, le=200.0)
+    max_distance_m: FiniteFloat = Field(18.0, ge=3.0, le=200.0)
+    min_altitude_m: FiniteFloat = Field(12.0, ge=2.0, le=500.0)
+    max_altitude_m: FiniteFloat = Field(20.0, ge=2.0, le=500.0)
+    max_bearing_deg: FiniteFloat = Field(
+        15.0, ge=0.0, le=35.0, description="largest angle off the camera axis at spawn"
+    )
+
+    @model_validator(mode="after")
+    def _ranges_ordered(self) -> Self:
+        if self.min_distance_m > self.max_distance_m:
+            raise ValueError("min_distance_m must not exceed max_distance_m")
+        if self.min_altitude_m > self.max_altitude_m:
+            raise ValueError("min_altitude_m must not exceed max_altitude_m")
+        return self
+
+
+class EnvConfig(WireModel):
+    """Everything that defines one environment; the body of ``POST /v1/envs``."""
+
+    scenario: ScenarioName = Field(
+        ScenarioName.ANY, description="intruder behaviour; 'any' draws one per episode"
+    )
+    seed: int | None = Field(None, ge=0, le=2**63 - 1)
+    dt: FiniteFloat = Field(0.1, ge=0.01, le=1.0, description="control step, s")
+    physics_hz: int = Field(240, ge=240, le=2400, description="physics substep rate")
+    autopilot_hz: int = Field(
+        60,
+        ge=10,
+        le=2400,
+        description="rate of the simulated autopilot's loops; motor forces are held "
+        "between its updates while physics keeps its own rate",
+    )
+    max_steps: int = Field(1500, ge=1, le=1_000_000, description="truncation horizon")
+    lost_limit: int = Field(50, ge=1, le=100_000, description="T_max, steps out of view")
+    observation_mode: Literal["oracle"] = Field(
+        "oracle", description="'oracle' projects the intruder's hull into the image"
+    )
+    history: int = Field(5, ge=1, le=32, description="observations stacked in the state")
+    intruder_min_speed_mps: FiniteFloat = Field(5.0, ge=0.5, le=25.0)
+    intruder_max_speed_mps: FiniteFloat = Field(10.0, ge=0.5, le=25.0)
+    buildings: int = Field(0, ge=0, le=64, description="random box buildings (occluders)")
+    wind_mps: tuple[FiniteFloat, FiniteFloat, FiniteFloat] = Field(
+        (0.0, 0.0, 0.0), description="steady wind, world frame, m/s"
+    )
+    waypoints: list[Waypoint] | None = Field(
+        None, description="timed path of the 'custom' scenario", max_length=10_000
+    )
+    camera: CameraConfig = CameraConfig()
+    reward: RewardConfig = RewardConfig()
+    action: ActionLimits = ActionLimits()
+    spawn: SpawnConfig = SpawnConfig()
+
+    @model_validator(mode="after")
+    def _consistent(self) -> Self:
+        if self.physics_hz % self.autopilot_hz:
+            raise ValueError("autopilot_hz must divide physics_hz")
+        updates = self.dt * self.autopilot_hz
+        if abs(updates - round(updates)) > 1e-6:
+            raise ValueError(f"dt * autopilot_hz must be a whole number (got {updates:g})")
+        if self.intruder_min_speed_mps > self.intruder_max_speed_mps:
+            raise ValueError("intruder_min_speed_mps must not exceed intruder_max_speed_mps")
+        if self.waypoints is not None:
+            check_waypoints(self.waypoints)
+        if self.scenario is ScenarioName.CUSTOM and self.waypoints is None:
+            raise ValueError("scenario 'custom' needs waypoints")
+        return self
+
+    @property
+    def autopilot_updates(self) -> int:
+        """Autopilot updates per control step."""
+        return round(self.dt * self.autopilot_hz)

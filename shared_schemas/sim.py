@@ -1,0 +1,254 @@
+"""Requests and responses of the sim server (``/v1/...``).
+
+Conventions used everywhere in the project:
+
+* Boxes are **normalised image coordinates** in [0, 1]: x to the right over the
+  image width, y downwards over the image height. They do not change meaning
+  when the camera resolution changes.
+* The "not seen" sentinel is the all-zero box with ``visible = false``; a seen
+  box always has positive width, so the zeros are unambiguous in a state stack.
+* Velocities in observations are in the chaser's **heading frame** (forward,
+  left, up; m/s), heading is the yaw in radians in [-pi, pi], counter-clockwise
+  from world x (east).
+* World frame: x east, y north, z up, metres.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+from pydantic import Field
+
+from shared_schemas.config import EnvConfig, FiniteFloat, ScenarioName, Waypoint, WireModel
+
+OBSERVATION_SIZE = 8
+ACTION_SIZE = 4
+
+ActionValue = Annotated[float, Field(ge=-1.0, le=1.0, allow_inf_nan=False)]
+Action = Annotated[list[ActionValue], Field(min_length=ACTION_SIZE, max_length=ACTION_SIZE)]
+Vec3 = tuple[FiniteFloat, FiniteFloat, FiniteFloat]
+
+
+class Box(WireModel):
+    """An axis-aligned box in normalised image coordinates."""
+
+    x_low: float
+    y_low: float
+    x_high: float
+    y_high: float
+
+
+class Observation(WireModel):
+    """Paper §4.2's O_t: the intruder's box and the chaser's velocity and heading."""
+
+    x_low: float
+    y_low: float
+    x_high: float
+    y_high: float
+    v_x: float = Field(description="forward speed, heading frame, m/s")
+    v_y: float = Field(description="leftward speed, heading frame, m/s")
+    v_z: float = Field(description="climb rate, m/s")
+    yaw: float = Field(description="heading, rad, [-pi, pi]")
+    visible: bool = Field(description="false: the box is the all-zero sentinel")
+
+    def vector(self) -> list[float]:
+        """The 8 numbers in the order the state stacks them."""
+        return [
+            self.x_low,
+            self.y_low,
+            self.x_high,
+            self.y_high,
+            self.v_x,
+            self.v_y,
+            self.v_z,
+            self.yaw,
+        ]
+
+
+class RewardTerms(WireModel):
+    """The three raw terms (before weighting) and the weighted total."""
+
+    track: float
+    align: float
+    penalty: float
+    total: float
+
+
+class Pose(WireModel):
+    """A drone's state in the world frame."""
+
+    position: Vec3
+    velocity: Vec3
+    rpy: Vec3 = Field(description="roll, pitch, yaw, rad")
+
+
+class Setpoint(WireModel):
+    """The velocity setpoint the flight controller received this step (after clipping)."""
+
+    forward_mps: float
+    lateral_mps: float
+    vertical_mps: float
+    yaw_rate_dps: float
+
+
+class StepInfo(WireModel):
+    """Ground truth beside the observation, for metrics and debugging."""
+
+    step: int = Field(description="control steps taken in this episode")
+    episode: int = Field(description="episodes started in this env, from 1")
+    time_s: float = Field(description="simulated time in this episode")
+    scenario: ScenarioName = Field(description="intruder behaviour of this episode")
+    true_box: Box | None = Field(description="oracle box; null when not visible")
+    visible: bool = Field(description="intruder inside the view and not occluded")
+    occluded: bool = Field(description="inside the view but hidden by an obstacle")
+    steps_lost: int = Field(description="consecutive steps out of view")
+    distance_m: float = Field(description="chaser to intruder")
+    trajectory_error_m: float = Field(description="chaser to the intruder's path so far")
+    too_close: bool
+    collided: bool = Field(description="the chaser touched the ground or an obstacle")
+    setpoint: Setpoint
+    chaser: Pose
+    intruder: Pose
+
+
+class CameraIntrinsics(WireModel):
+    """Pinhole intrinsics of the rendered image, in pixels."""
+
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    hfov_deg: float
+    vfov_deg: float
+
+
+class SpaceSpec(WireModel):
+    """A Gymnasium ``Box`` space as data."""
+
+    shape: list[int]
+    low: list[float]
+    high: list[float]
+    dtype: Literal["float32"] = "float32"
+
+
+class EnvCreated(WireModel):
+    """Answer to ``POST /v1/envs``."""
+
+    env_id: str
+    config: EnvConfig
+    camera: CameraIntrinsics
+    observation_space: SpaceSpec
+    action_space: SpaceSpec
+    protocol_version: str
+
+
+class EnvSummary(WireModel):
+    env_id: str
+    scenario: ScenarioName
+    episode: int
+    step: int
+    idle_s: float
+
+
+class EnvList(WireModel):
+    envs: list[EnvSummary]
+    max_envs: int
+
+
+class ResetRequest(WireModel):
+    """Body of ``POST /v1/envs/{id}/reset``; every field optional."""
+
+    seed: int | None = Field(None, ge=0, le=2**63 - 1)
+    scenario: ScenarioName | None = None
+    waypoints: list[Waypoint] | None = Field(None, max_length=10_000)
+
+
+class ResetResponse(WireModel):
+    observation: Observation
+    state: list[list[float]] = Field(description="history x 8, oldest first")
+    info: StepInfo
+
+
+class StepRequest(WireModel):
+    """Body of ``POST /v1/envs/{id}/step``: the policy's output in [-1, 1]^4."""
+
+    action: Action = Field(description="forward, lateral, vertical, yaw rate in [-1, 1]")
+
+
+class StepResult(WireModel):
+    observation: Observation
+    state: list[list[float]] = Field(description="history x 8, oldest first")
+    reward: float
+    reward_terms: RewardTerms
+    terminated: bool = Field(description="episode ended by the task (intruder lost)")
+    truncated: bool = Field(description="episode cut by the step limit; bootstrap")
+    info: StepInfo
+
+
+class BatchStepItem(WireModel):
+    env_id: str = Field(min_length=1, max_length=64)
+    action: Action
+
+
+class BatchStepRequest(WireModel):
+    """Body of ``POST /v1/step``: one action for each of many envs of this server."""
+
+    items: list[BatchStepItem] = Field(min_length=1, max_length=1024)
+
+
+class BatchStepResult(StepResult):
+    env_id: str
+
+
+class BatchStepResponse(WireModel):
+    results: list[BatchStepResult]
+
+
+class RenderQuery(WireModel):
+    """Query string of ``GET /v1/envs/{id}/render``."""
+
+    format: Literal["png", "jpeg"] = "png"
+    boxes: bool = Field(False, description="draw the true box on the frame")
+
+
+class ServerLimits(WireModel):
+    max_envs: int
+    env_ttl_s: float
+    max_body_bytes: int
+    max_batch: int
+
+
+class ServerInfo(WireModel):
+    """Answer to ``GET /v1/info``."""
+
+    service: str
+    version: str
+    protocol_version: str
+    scenarios: list[ScenarioName]
+    observation_modes: list[str]
+    renderers: list[str]
+    limits: ServerLimits
+    envs_active: int
+
+
+class Health(WireModel):
+    status: Literal["ok"] = "ok"
+
+
+class ErrorDetail(WireModel):
+    """One field error, as pydantic reports it."""
+
+    loc: list[str | int]
+    msg: str
+    type: str
+
+
+class ErrorBody(WireModel):
+    """Every 4xx/5xx answer of every service."""
+
+    error: str = Field(description="machine-readable code, e.g. 'env_not_found'")
+    message: str
+    status: int
+    details: list[ErrorDetail] = Field(default_factory=list)

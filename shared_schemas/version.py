@@ -1,0 +1,7 @@
+"""Protocol version of the sim/detector/trainer wire format.
+
+Bumped whenever a request or response changes shape, so a trainer can refuse a
+server that speaks another dialect instead of failing deep inside a step.
+"""
+
+PROTOCOL_VERSION = "1.0"

@@ -1,0 +1,47 @@
+"""The sim server's exceptions, each carrying the HTTP status it maps to.
+
+The env core raises these without knowing about HTTP; the Flask app turns any
+of them into an ``ErrorBody`` in one place (``app.py``).
+"""
+
+from __future__ import annotations
+
+
+class SimError(Exception):
+    """Base of every error the sim server reports to a client."""
+
+    status = 500
+    code = "internal_error"
+
+
+class EnvNotFound(SimError):
+    status = 404
+    code = "env_not_found"
+
+    def __init__(self, env_id: str) -> None:
+        super().__init__(f"no env with id {env_id!r} (it may have been deleted or reaped)")
+        self.env_id = env_id
+
+
+class CapacityExceeded(SimError):
+    status = 503
+    code = "capacity_exceeded"
+
+
+class InvalidConfig(SimError):
+    """A request that is well-formed but asks for something the env cannot do."""
+
+    status = 422
+    code = "invalid_config"
+
+
+class RendererUnavailable(SimError):
+    status = 422
+    code = "renderer_unavailable"
+
+
+class EpisodeOver(SimError):
+    """A step on an env whose episode ended (or never started): reset it first."""
+
+    status = 409
+    code = "needs_reset"
