@@ -21,6 +21,7 @@ from shared_schemas.config import CameraConfig
 from shared_schemas.sim import CameraIntrinsics
 from sim_server.quadrotor import RigidState, Vec3
 
+SKY_RGB = (158, 196, 230)
 NEAR_M = 0.05
 FAR_M = 1500.0
 
@@ -137,5 +138,7 @@ class PinholeCamera:
         )
         rgba = np.asarray(rgba, dtype=np.uint8).reshape(self.height, self.width, 4)
         rgb = cv2.cvtColor(rgba, cv2.COLOR_RGBA2RGB)
+        # TinyRenderer leaves the empty sky pure white; no body in the scene is.
+        rgb[(rgb == 255).all(axis=2)] = SKY_RGB
         mask = np.asarray(seg).reshape(self.height, self.width) if segmentation else None
         return rgb, mask

@@ -417,6 +417,11 @@ class ChaseEnv(gym.Env[np.ndarray, np.ndarray]):
         return mask
 
     @property
+    def needs_reset(self) -> bool:
+        """True before the first reset and after an episode ended."""
+        return self._done
+
+    @property
     def true_box_px(self) -> PixelBox | None:
         return self._outcome.box_px if self._outcome else None
 

@@ -1,0 +1,1 @@
+"""chaser: the ``chaser`` command line that ties the services together."""

@@ -1,0 +1,5 @@
+import sys
+
+from chaser.cli import main
+
+sys.exit(main())

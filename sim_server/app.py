@@ -1,0 +1,250 @@
+"""The sim server's HTTP API: a thin Flask shell over the env core.
+
+Bodies are validated by the ``shared_schemas`` models (pydantic's Rust JSON
+parser), answers are serialised by them; every error leaves as an
+``ErrorBody`` from the one place below that maps exceptions to statuses.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from typing import TypeVar
+
+from flask import Flask, Response, g, request
+from pydantic import BaseModel, ValidationError
+from werkzeug.exceptions import HTTPException
+
+from shared_schemas.config import EnvConfig, ScenarioName
+from shared_schemas.openapi import SIM_ROUTES, build_openapi
+from shared_schemas.sim import (
+    BatchStepRequest,
+    BatchStepResponse,
+    BatchStepResult,
+    EnvCreated,
+    EnvList,
+    ErrorBody,
+    ErrorDetail,
+    Health,
+    RenderQuery,
+    ResetRequest,
+    ServerInfo,
+    ServerLimits,
+    StepRequest,
+)
+from shared_schemas.version import PACKAGE_VERSION, PROTOCOL_VERSION
+from sim_server.env import ChaseEnv
+from sim_server.errors import EpisodeOver, InvalidConfig, SimError
+from sim_server.imaging import MEDIA_TYPES, TRUE_BOX_BGR, draw_box, encode
+from sim_server.metrics import SimMetrics
+from sim_server.registry import EnvRegistry, Reaper
+from sim_server.settings import SimServerSettings
+from sim_server.world import egl_available
+
+log = logging.getLogger("chaser.sim")
+
+M = TypeVar("M", bound=BaseModel)
+
+JSON = "application/json"
+
+
+class UnsupportedMediaType(SimError):
+    status = 415
+    code = "unsupported_media_type"
+
+
+def json_response(model: BaseModel, status: int = 200) -> Response:
+    return Response(model.model_dump_json(), status=status, mimetype=JSON)
+
+
+def error_response(code: str, message: str, status: int, details: list[ErrorDetail]) -> Response:
+    body = ErrorBody(error=code, message=message, status=status, details=details)
+    return json_response(body, status)
+
+
+def parse_body(model: type[M]) -> M:
+    """The request body as ``model``; an empty body means ``{}`` (all defaults)."""
+    data = request.get_data(cache=False)
+    if not data.strip():
+        data = b"{}"
+    elif request.mimetype != JSON:
+        raise UnsupportedMediaType(
+            f"send the body as {JSON} (got {request.mimetype or 'no content type'!r})"
+        )
+    return model.model_validate_json(data)
+
+
+def _details(exc: ValidationError) -> list[ErrorDetail]:
+    return [
+        ErrorDetail(loc=[str(x) if not isinstance(x, int) else x for x in e["loc"]],
+                    msg=e["msg"], type=e["type"])
+        for e in exc.errors(include_url=False, include_input=False)
+    ]
+
+
+def describe(env_id: str, env: ChaseEnv) -> EnvCreated:
+    observation_space, action_space = env.spaces()
+    return EnvCreated(
+        env_id=env_id,
+        config=env.config,
+        camera=env.camera.intrinsics(),
+        observation_space=observation_space,
+        action_space=action_space,
+        protocol_version=PROTOCOL_VERSION,
+    )
+
+
+def create_app(settings: SimServerSettings | None = None) -> Flask:
+    settings = settings or SimServerSettings()
+    app = Flask("chaser_sim")
+    app.config["MAX_CONTENT_LENGTH"] = settings.max_body_bytes
+    registry = EnvRegistry(settings.max_envs, settings.env_ttl_s)
+    metrics = SimMetrics(lambda: len(registry), lambda: registry.reaped_total)
+    reaper = Reaper(registry, settings.reap_interval_s)
+    reaper.start()
+    app.extensions["chaser_registry"] = registry
+    app.extensions["chaser_reaper"] = reaper
+    openapi = build_openapi("chaser sim server", PACKAGE_VERSION, SIM_ROUTES)
+
+    # ---- cross-cutting ----------------------------------------------------------------
+
+    @app.before_request
+    def _start_timer() -> None:
+        g.started = time.perf_counter()
+
+    @app.after_request
+    def _record(response: Response) -> Response:
+        rule = request.url_rule.rule if request.url_rule is not None else "unmatched"
+        metrics.observe(rule, response.status_code, time.perf_counter() - g.get("started", 0.0))
+        return response
+
+    @app.errorhandler(SimError)
+    def _sim_error(exc: SimError) -> Response:
+        return error_response(exc.code, str(exc), exc.status, [])
+
+    @app.errorhandler(ValidationError)
+    def _invalid(exc: ValidationError) -> Response:
+        details = _details(exc)
+        if any(d.type == "json_invalid" for d in details):
+            return error_response("invalid_json", "the body is not valid JSON", 400, details)
+        fields = ", ".join(".".join(str(x) for x in d.loc) or "body" for d in details)
+        return error_response("validation_error", f"invalid field(s): {fields}", 422, details)
+
+    @app.errorhandler(HTTPException)
+    def _http(exc: HTTPException) -> Response:
+        code = (exc.name or "error").lower().replace(" ", "_")
+        return error_response(code, exc.description or code, exc.code or 500, [])
+
+    @app.errorhandler(Exception)
+    def _unexpected(exc: Exception) -> Response:
+        log.exception("unhandled error on %s %s", request.method, request.path)
+        return error_response("internal_error", f"{type(exc).__name__}: {exc}", 500, [])
+
+    # ---- service --------------------------------------------------------------------
+
+    @app.get("/healthz")
+    def healthz() -> Response:
+        return json_response(Health())
+
+    @app.get("/v1/info")
+    def info() -> Response:
+        return json_response(
+            ServerInfo(
+                service="chaser-sim",
+                version=PACKAGE_VERSION,
+                protocol_version=PROTOCOL_VERSION,
+                scenarios=list(ScenarioName),
+                observation_modes=["oracle"],
+                renderers=["tiny", "egl"] if egl_available() else ["tiny"],
+                limits=ServerLimits(
+                    max_envs=settings.max_envs,
+                    env_ttl_s=settings.env_ttl_s,
+                    max_body_bytes=settings.max_body_bytes,
+                    max_batch=settings.max_batch,
+                ),
+                envs_active=len(registry),
+            )
+        )
+
+    @app.get("/openapi.json")
+    def openapi_doc() -> Response:
+        return app.json.response(openapi)
+
+    @app.get("/metrics")
+    def metrics_text() -> Response:
+        return Response(metrics.render(), mimetype="text/plain; version=0.0.4")
+
+    # ---- envs ------------------------------------------------------------------------
+
+    @app.post("/v1/envs")
+    def create_env() -> Response:
+        config = parse_body(EnvConfig)
+        slot = registry.create(config)
+        return json_response(describe(slot.env_id, slot.env), 201)
+
+    @app.get("/v1/envs")
+    def list_envs() -> Response:
+        return json_response(EnvList(envs=registry.summaries(), max_envs=settings.max_envs))
+
+    @app.get("/v1/envs/<env_id>")
+    def get_env(env_id: str) -> Response:
+        with registry.use(env_id) as env:
+            return json_response(describe(env_id, env))
+
+    @app.delete("/v1/envs/<env_id>")
+    def delete_env(env_id: str) -> Response:
+        registry.delete(env_id)
+        return Response(status=204)
+
+    @app.post("/v1/envs/<env_id>/reset")
+    def reset_env(env_id: str) -> Response:
+        body = parse_body(ResetRequest)
+        with registry.use(env_id) as env:
+            result = env.reset_wire(body.seed, body.scenario, body.waypoints)
+        metrics.episodes.inc()
+        return json_response(result)
+
+    @app.post("/v1/envs/<env_id>/step")
+    def step_env(env_id: str) -> Response:
+        body = parse_body(StepRequest)
+        with registry.use(env_id) as env:
+            result = env.step_wire(body.action)
+        metrics.steps.inc()
+        return json_response(result)
+
+    @app.post("/v1/step")
+    def step_batch() -> Response:
+        body = parse_body(BatchStepRequest)
+        if len(body.items) > settings.max_batch:
+            raise InvalidConfig(
+                f"items: {len(body.items)} items, this server takes at most {settings.max_batch}"
+            )
+        ids = [item.env_id for item in body.items]
+        seen: set[str] = set()
+        for env_id in ids:
+            if env_id in seen:
+                raise InvalidConfig(f"items: env {env_id!r} appears more than once")
+            seen.add(env_id)
+        with registry.use_many(ids) as envs:
+            # Check every env first so a bad item steps none of them.
+            for env_id, env in zip(ids, envs, strict=True):
+                if env.needs_reset:
+                    raise EpisodeOver(f"env {env_id!r}: the episode is over, reset it first")
+            results = [
+                BatchStepResult.model_construct(env_id=item.env_id, **dict(env.step_wire(item.action)))
+                for item, env in zip(body.items, envs, strict=True)
+            ]
+        metrics.steps.inc(len(results))
+        return json_response(BatchStepResponse.model_construct(results=results))
+
+    @app.get("/v1/envs/<env_id>/render")
+    def render_env(env_id: str) -> Response:
+        query = RenderQuery.model_validate(request.args.to_dict())
+        with registry.use(env_id) as env:
+            rgb = env.frame()
+            box = env.true_box_px
+        if query.boxes and box is not None:
+            rgb = draw_box(rgb, box, TRUE_BOX_BGR)
+        return Response(encode(rgb, query.format), mimetype=MEDIA_TYPES[query.format])
+
+    return app

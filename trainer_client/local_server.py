@@ -1,0 +1,71 @@
+"""Start a sim server on this machine, on a free loopback port, for as long as needed.
+
+Used by ``chaser demo``, the benchmarks and the integration tests: all of them
+want a real server process (gunicorn) rather than an in-process test client.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from trainer_client.sim_client import SimClient
+
+START_TIMEOUT_S = 60.0
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return int(s.getsockname()[1])
+
+
+class LocalSimServer:
+    """``with LocalSimServer() as url:`` runs ``chaser sim serve`` until the block ends."""
+
+    def __init__(self, extra_args: list[str] | None = None, log_path: Path | None = None) -> None:
+        self.port = free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.extra_args = extra_args or []
+        self.log_path = log_path
+        self.process: subprocess.Popen[bytes] | None = None
+
+    def start(self) -> str:
+        cmd = [sys.executable, "-m", "chaser", "sim", "serve", "--port", str(self.port)]
+        log = open(self.log_path, "ab") if self.log_path else subprocess.DEVNULL  # noqa: SIM115
+        self.process = subprocess.Popen(
+            [*cmd, *self.extra_args], stdout=log, stderr=log, env={**os.environ}
+        )
+        deadline = time.monotonic() + START_TIMEOUT_S
+        with SimClient(self.url, timeout_s=2.0) as client:
+            while time.monotonic() < deadline:
+                if self.process.poll() is not None:
+                    raise RuntimeError(f"sim server exited with {self.process.returncode}")
+                try:
+                    client.health()
+                    return self.url
+                except OSError:
+                    time.sleep(0.1)
+        self.stop()
+        raise RuntimeError(f"sim server on port {self.port} did not answer in {START_TIMEOUT_S} s")
+
+    def stop(self) -> None:
+        if self.process is None or self.process.poll() is not None:
+            return
+        self.process.send_signal(signal.SIGTERM)
+        try:
+            self.process.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            self.process.kill()
+            self.process.wait(timeout=5)
+
+    def __enter__(self) -> str:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
