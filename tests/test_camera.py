@@ -1,0 +1,112 @@
+"""Camera intrinsics, the oracle's projection against rendered pixels, occlusion."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+
+import numpy as np
+import pybullet as p
+import pytest
+
+from shared_schemas.config import CameraConfig
+from sim_server.airframe import load_airframe
+from sim_server.camera import SKY_RGB, PinholeCamera
+from sim_server.quadrotor import Quadrotor, hull_points
+from sim_server.world import Building, World
+
+
+@pytest.fixture
+def world() -> Iterator[World]:
+    w = World(240, 60)
+    w.build([])
+    yield w
+    w.close()
+
+
+def place(world: World, position: tuple[float, float, float], rpy: tuple[float, float, float]) -> Quadrotor:
+    drone = Quadrotor(world.client, load_airframe(), position, 0.0)
+    p.resetBasePositionAndOrientation(
+        drone.body, position, p.getQuaternionFromEuler(rpy), physicsClientId=world.client
+    )
+    return drone
+
+
+def test_intrinsics_match_the_image_and_fov() -> None:
+    cam = PinholeCamera(CameraConfig(width=640, height=480, hfov_deg=80.0), (0.0, 0.0, 0.0))
+    k = cam.intrinsics()
+    assert k.fx == pytest.approx(320.0 / math.tan(math.radians(40.0)))
+    assert k.fy == k.fx and (k.cx, k.cy) == (320.0, 240.0)
+    assert math.tan(math.radians(k.vfov_deg / 2)) == pytest.approx(240.0 / k.fy)
+    wide = PinholeCamera(CameraConfig(width=320, height=180, hfov_deg=80.0), (0.0, 0.0, 0.0))
+    assert wide.intrinsics().vfov_deg < k.vfov_deg, "the aspect follows the image"
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_projection_matches_rendered_pixels_within_2px(world: World, seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    config = CameraConfig(width=320, height=240)
+    camera = PinholeCamera(config, load_airframe().camera_mount_m)
+    chaser_rpy = tuple(float(v) for v in np.radians(rng.uniform([-25, -20, -180], [25, 20, 180])))
+    chaser = place(world, (0.0, 0.0, 20.0), chaser_rpy)  # type: ignore[arg-type]
+    state = chaser.read()
+    pose = camera.pose(state)
+    distance = float(rng.uniform(2.5, 12.0))
+    # somewhere inside the view: a random ray within +-25 deg x +-18 deg of the axis
+    ax, ay = np.radians(rng.uniform(-25, 25)), np.radians(rng.uniform(-18, 18))
+    direction = (
+        np.array(pose.forward) + math.tan(ax) * np.array(pose.right) + math.tan(ay) * np.array(pose.up)
+    )
+    target = np.array(pose.eye) + distance * direction / np.linalg.norm(direction)
+    intruder_rpy = tuple(float(v) for v in np.radians(rng.uniform([-20, -20, -180], [20, 20, 180])))
+    intruder = place(world, tuple(target.tolist()), intruder_rpy)  # type: ignore[arg-type]
+    box = camera.project_hull(pose, hull_points(world.client, intruder.body), intruder.read())
+    assert box is not None
+    _, mask = camera.render(world.client, pose, segmentation=True)
+    assert mask is not None
+    ys, xs = np.nonzero(mask == intruder.body)
+    assert len(xs) > 0
+    rendered = (xs.min(), ys.min(), xs.max() + 1, ys.max() + 1)
+    assert np.max(np.abs(np.array(box) - np.array(rendered))) <= 2.0, (box, rendered)
+
+
+def test_camera_rolls_with_the_body(world: World) -> None:
+    camera = PinholeCamera(CameraConfig(), load_airframe().camera_mount_m)
+    intruder = place(world, (12.0, 0.0, 23.0), (0.0, 0.0, 0.0))
+    hull = hull_points(world.client, intruder.body)
+    angles = []
+    for roll_deg in (0.0, 30.0):
+        chaser = place(world, (0.0, 0.0, 20.0), (math.radians(roll_deg), 0.0, 0.0))
+        box = camera.project_hull(camera.pose(chaser.read()), hull, intruder.read())
+        assert box is not None
+        u, v = (box[0] + box[2]) / 2 - camera.cx, (box[1] + box[3]) / 2 - camera.cy
+        angles.append(math.degrees(math.atan2(u, -v)))
+        p.removeBody(chaser.body, physicsClientId=world.client)
+    assert angles[0] == pytest.approx(0.0, abs=1.0), "straight above the centre when level"
+    assert angles[1] - angles[0] == pytest.approx(-30.0, abs=2.0), "rolling right turns it left"
+
+
+def test_out_of_view_and_occluded(world: World) -> None:
+    camera = PinholeCamera(CameraConfig(), load_airframe().camera_mount_m)
+    chaser = place(world, (0.0, 0.0, 20.0), (0.0, 0.0, 0.0))
+    pose = camera.pose(chaser.read())
+    behind = place(world, (-10.0, 0.0, 20.0), (0.0, 0.0, 0.0))
+    hull = hull_points(world.client, behind.body)
+    assert camera.project_hull(pose, hull, behind.read()) is None
+    ahead = place(world, (30.0, 0.0, 20.0), (0.0, 0.0, 0.0))
+    assert camera.project_hull(pose, hull, ahead.read()) is not None
+    assert camera.line_of_sight(world.client, pose, ahead.body, [(30.0, 0.0, 20.0)])
+    world.build([Building(15.0, 0.0, 2.0, 2.0, 40.0)])
+    chaser = place(world, (0.0, 0.0, 20.0), (0.0, 0.0, 0.0))
+    ahead = place(world, (30.0, 0.0, 20.0), (0.0, 0.0, 0.0))
+    pose = camera.pose(chaser.read())
+    assert not camera.line_of_sight(world.client, pose, ahead.body, [(30.0, 0.0, 20.0)])
+
+
+def test_render_shows_sky_above_and_ground_below(world: World) -> None:
+    camera = PinholeCamera(CameraConfig(width=160, height=120), load_airframe().camera_mount_m)
+    chaser = place(world, (0.0, 0.0, 20.0), (0.0, 0.0, 0.0))
+    rgb, mask = camera.render(world.client, camera.pose(chaser.read()))
+    assert rgb.shape == (120, 160, 3) and rgb.dtype == np.uint8 and mask is None
+    assert tuple(rgb[5, 80]) == SKY_RGB
+    assert tuple(rgb[115, 80]) != SKY_RGB
