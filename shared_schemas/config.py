@@ -8,6 +8,7 @@ field has a default: ``POST /v1/envs`` with ``{}`` gives the paper's setting.
 from __future__ import annotations
 
 from enum import StrEnum
+from itertools import pairwise
 from typing import Annotated, Literal, Self
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
@@ -65,7 +66,7 @@ def check_waypoints(waypoints: list[Waypoint]) -> list[Waypoint]:
     if len(waypoints) < 2:
         raise ValueError("a custom path needs at least 2 waypoints")
     times = [w.t for w in waypoints]
-    if any(b <= a for a, b in zip(times, times[1:], strict=False)):
+    if any(b <= a for a, b in pairwise(times)):
         raise ValueError("waypoint times must be strictly increasing")
     return waypoints
 

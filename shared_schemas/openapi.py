@@ -13,6 +13,7 @@ from typing import Any
 from pydantic import BaseModel
 from pydantic.json_schema import models_json_schema
 
+from shared_schemas.config import EnvConfig
 from shared_schemas.sim import (
     BatchStepRequest,
     BatchStepResponse,
@@ -27,7 +28,6 @@ from shared_schemas.sim import (
     StepRequest,
     StepResult,
 )
-from shared_schemas.config import EnvConfig
 from shared_schemas.version import PROTOCOL_VERSION
 
 REF = "#/components/schemas/{model}"
@@ -120,9 +120,7 @@ def build_openapi(title: str, version: str, routes: tuple[Route, ...]) -> dict[s
     for r in routes:
         models.update(m for m in (r.request, r.response) if m is not None)
     ordered = sorted(models, key=lambda m: m.__name__)
-    _, schema = models_json_schema(
-        [(m, "validation") for m in ordered], ref_template=REF
-    )
+    _, schema = models_json_schema([(m, "validation") for m in ordered], ref_template=REF)
     paths: dict[str, dict[str, Any]] = {}
     for r in routes:
         op: dict[str, Any] = {"summary": r.summary, "operationId": _operation_id(r)}

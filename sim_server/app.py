@@ -11,6 +11,7 @@ import logging
 import time
 from typing import TypeVar
 
+import orjson
 from flask import Flask, Response, g, request
 from pydantic import BaseModel, ValidationError
 from werkzeug.exceptions import HTTPException
@@ -76,8 +77,11 @@ def parse_body(model: type[M]) -> M:
 
 def _details(exc: ValidationError) -> list[ErrorDetail]:
     return [
-        ErrorDetail(loc=[str(x) if not isinstance(x, int) else x for x in e["loc"]],
-                    msg=e["msg"], type=e["type"])
+        ErrorDetail(
+            loc=[str(x) if not isinstance(x, int) else x for x in e["loc"]],
+            msg=e["msg"],
+            type=e["type"],
+        )
         for e in exc.errors(include_url=False, include_input=False)
     ]
 
@@ -168,7 +172,7 @@ def create_app(settings: SimServerSettings | None = None) -> Flask:
 
     @app.get("/openapi.json")
     def openapi_doc() -> Response:
-        return app.json.response(openapi)
+        return Response(orjson.dumps(openapi), mimetype=JSON)
 
     @app.get("/metrics")
     def metrics_text() -> Response:
@@ -231,7 +235,9 @@ def create_app(settings: SimServerSettings | None = None) -> Flask:
                 if env.needs_reset:
                     raise EpisodeOver(f"env {env_id!r}: the episode is over, reset it first")
             results = [
-                BatchStepResult.model_construct(env_id=item.env_id, **dict(env.step_wire(item.action)))
+                BatchStepResult.model_construct(
+                    env_id=item.env_id, **dict(env.step_wire(item.action))
+                )
                 for item, env in zip(body.items, envs, strict=True)
             ]
         metrics.steps.inc(len(results))

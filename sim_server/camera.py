@@ -80,10 +80,10 @@ class PinholeCamera:
         axes = self._body_axes @ rot.T  # rows: right, up, forward in world
         eye = np.array(body.position) + rot @ np.array(self.mount)
         return CameraPose(
-            tuple(eye.tolist()),  # type: ignore[arg-type]
-            tuple(axes[0].tolist()),  # type: ignore[arg-type]
-            tuple(axes[1].tolist()),  # type: ignore[arg-type]
-            tuple(axes[2].tolist()),  # type: ignore[arg-type]
+            tuple(eye.tolist()),
+            tuple(axes[0].tolist()),
+            tuple(axes[1].tolist()),
+            tuple(axes[2].tolist()),
         )
 
     def project_hull(
@@ -109,7 +109,9 @@ class PinholeCamera:
             return None
         return (x0, y0, x1, y1)
 
-    def line_of_sight(self, client: int, pose: CameraPose, target_body: int, targets: list[Vec3]) -> bool:
+    def line_of_sight(
+        self, client: int, pose: CameraPose, target_body: int, targets: list[Vec3]
+    ) -> bool:
         """Whether any ray from the lens to ``targets`` reaches ``target_body`` unblocked."""
         hits = p.rayTestBatch([pose.eye] * len(targets), targets, physicsClientId=client)
         return any(hit[0] in (target_body, -1) for hit in hits)

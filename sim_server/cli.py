@@ -10,7 +10,7 @@ from shared_schemas.version import PACKAGE_VERSION
 from sim_server.settings import DEFAULT_PORT, SimServerSettings
 
 
-def add_commands(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def add_commands(subparsers: argparse._SubParsersAction) -> None:
     sim = subparsers.add_parser("sim", help="the PyBullet sim server")
     sim_sub = sim.add_subparsers(dest="sim_command", required=True)
 

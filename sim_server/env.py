@@ -118,7 +118,7 @@ class PathMemory:
 class ChaseEnv(gym.Env[np.ndarray, np.ndarray]):
     """A chaser quadrotor keeping an intruder quadrotor centred in its camera."""
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}  # noqa: RUF012
 
     def __init__(
         self,
@@ -137,9 +137,11 @@ class ChaseEnv(gym.Env[np.ndarray, np.ndarray]):
         self.world = World(config.physics_hz, config.autopilot_hz, config.camera.renderer)
         self.camera = PinholeCamera(config.camera, self.airframe.camera_mount_m)
         self.reward = Reward(config.reward, config.camera.width, config.camera.height)
-        self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(ACTION_SIZE,), dtype=np.float32)
+        self._action_box = gym.spaces.Box(-1.0, 1.0, shape=(ACTION_SIZE,), dtype=np.float32)
         low, high = observation_bounds(config.history)
-        self.observation_space = gym.spaces.Box(low, high, dtype=np.float32)
+        self._state_box = gym.spaces.Box(low, high, dtype=np.float32)
+        self.action_space = self._action_box
+        self.observation_space = self._state_box
         a = config.action
         self._action_scale = (
             a.max_forward_mps,
@@ -280,7 +282,10 @@ class ChaseEnv(gym.Env[np.ndarray, np.ndarray]):
         dt = self._autopilot_dt
         now = self.time_s
         for _ in range(self.config.autopilot_updates):
-            for vehicle, ctl in ((self.chaser, self.chaser_ctl), (self.intruder, self.intruder_ctl)):
+            for vehicle, ctl in (
+                (self.chaser, self.chaser_ctl),
+                (self.intruder, self.intruder_ctl),
+            ):
                 state = vehicle.read()
                 vehicle.apply(ctl.update(state, dt, now), state, dt)
             self.world.step()
@@ -319,7 +324,9 @@ class ChaseEnv(gym.Env[np.ndarray, np.ndarray]):
         box = self.camera.project_hull(pose, self._hull, intruder)
         occluded = False
         if box is not None:
-            sight = [intruder.position] + [self._world_point(intruder, m) for m in self._motor_points()]
+            sight = [intruder.position] + [
+                self._world_point(intruder, m) for m in self._motor_points()
+            ]
             if not self.camera.line_of_sight(self.world.client, pose, self.intruder.body, sight):
                 occluded = True
                 box = None
@@ -342,7 +349,7 @@ class ChaseEnv(gym.Env[np.ndarray, np.ndarray]):
         else:
             w, h = self.camera.width, self.camera.height
             norm_box = [box[0] / w, box[1] / h, box[2] / w, box[3] / h]
-        observation = norm_box + [clip(cy * vx + sy * vy), clip(-sy * vx + cy * vy), clip(vz), yaw]
+        observation = [*norm_box, clip(cy * vx + sy * vy), clip(-sy * vx + cy * vy), clip(vz), yaw]
         return StepOutcome(
             observation=observation,
             visible=visible,
@@ -394,7 +401,7 @@ class ChaseEnv(gym.Env[np.ndarray, np.ndarray]):
             },
         }
 
-    def render(self) -> np.ndarray | None:  # type: ignore[override]
+    def render(self) -> np.ndarray | None:
         if self.render_mode != "rgb_array":
             return None
         return self.frame()
@@ -438,8 +445,8 @@ class ChaseEnv(gym.Env[np.ndarray, np.ndarray]):
     # ---- the wire --------------------------------------------------------------------
 
     def spaces(self) -> tuple[SpaceSpec, SpaceSpec]:
-        obs = self.observation_space
-        act = self.action_space
+        obs = self._state_box
+        act = self._action_box
         return (
             SpaceSpec(
                 shape=list(obs.shape),
@@ -522,6 +529,4 @@ class ChaseEnv(gym.Env[np.ndarray, np.ndarray]):
 
 
 def _pose(state: RigidState) -> Pose:
-    return Pose.model_construct(
-        position=state.position, velocity=state.velocity, rpy=state.rpy()
-    )
+    return Pose.model_construct(position=state.position, velocity=state.velocity, rpy=state.rpy())

@@ -21,6 +21,11 @@ from sim_server.quadrotor import Quadrotor, RigidState, Vec3
 GRAVITY = 9.81
 
 
+def _clamp(x: float, bound: float) -> float:
+    """``x`` limited to [-bound, bound]."""
+    return -bound if x < -bound else (bound if x > bound else x)
+
+
 def wrap_angle(angle: float) -> float:
     """Angle in [-pi, pi)."""
     return (angle + math.pi) % (2.0 * math.pi) - math.pi
@@ -74,7 +79,7 @@ class GuidedController:
         else:
             sp = self.setpoint
             yaw_rate = self.yaw_rate
-        sp_z = max(-self.max_climb, min(self.max_climb, sp[2]))
+        sp_z = _clamp(sp[2], self.max_climb)
 
         # Shape the target: bounded acceleration toward the setpoint.
         tx, ty, tz = self.target
@@ -84,27 +89,32 @@ class GuidedController:
         if norm > step_h:
             dx, dy = dx * step_h / norm, dy * step_h / norm
         step_v = g.max_vertical_accel_mps2 * dt
-        dz = max(-step_v, min(step_v, sp_z - tz))
+        dz = _clamp(sp_z - tz, step_v)
         self.target = (tx + dx, ty + dy, tz + dz)
         ff = (dx / dt, dy / dt, dz / dt)
 
-        # PI velocity loop with drag feed-forward.
+        # PI velocity loop with drag feed-forward (unrolled: this runs per autopilot tick).
         v = state.velocity
         drag = self.vehicle.drag_acceleration(v)
         limit = g.integrator_limit_mps2
-        acc = []
-        for axis in range(3):
-            kp, ki = (g.velocity_z_p, g.velocity_z_i) if axis == 2 else (g.velocity_p, g.velocity_i)
-            err = self.target[axis] - v[axis]
-            integral = self._integral[axis] + ki * err * dt
-            integral = max(-limit, min(limit, integral))
-            self._integral[axis] = integral
-            acc.append(kp * err + integral + ff[axis] + drag[axis])
+        ix, iy, iz = self._integral
+        ex, ey, ez = self.target[0] - v[0], self.target[1] - v[1], self.target[2] - v[2]
+        ix = _clamp(ix + g.velocity_i * ex * dt, limit)
+        iy = _clamp(iy + g.velocity_i * ey * dt, limit)
+        iz = _clamp(iz + g.velocity_z_i * ez * dt, limit)
+        self._integral = [ix, iy, iz]
+        acc = (
+            g.velocity_p * ex + ix + ff[0] + drag[0],
+            g.velocity_p * ey + iy + ff[1] + drag[1],
+            g.velocity_z_p * ez + iz + ff[2] + drag[2],
+        )
 
         # Limit vertical and horizontal acceleration, the latter by the tilt too.
-        az = max(-g.max_vertical_accel_mps2, min(g.max_vertical_accel_mps2, acc[2]))
+        az = _clamp(acc[2], g.max_vertical_accel_mps2)
         lift = max(0.3 * GRAVITY, az + GRAVITY)
-        ah_max = min(g.max_horizontal_accel_mps2 + abs(drag[0]) + abs(drag[1]), lift * self.tan_max_tilt)
+        ah_max = min(
+            g.max_horizontal_accel_mps2 + abs(drag[0]) + abs(drag[1]), lift * self.tan_max_tilt
+        )
         ax, ay = acc[0], acc[1]
         ah = math.hypot(ax, ay)
         if ah > ah_max:
@@ -120,7 +130,7 @@ class GuidedController:
             self._yaw_target = yaw
         # Integrate the yaw target but never let it run away from the real heading.
         lead = wrap_angle(self._yaw_target + yaw_rate * dt - yaw)
-        lead = max(-0.5, min(0.5, lead))
+        lead = _clamp(lead, 0.5)
         self._yaw_target = wrap_angle(yaw + lead)
         c, s = math.cos(self._yaw_target), math.sin(self._yaw_target)
         # b2 = normalise(b3 x (c, s, 0)); b1 = b2 x b3

@@ -70,7 +70,7 @@ class Quadrotor:
         p.resetBaseVelocity(self.body, velocity, (0.0, 0.0, 0.0), physicsClientId=client)
         dyn = p.getDynamicsInfo(self.body, -1, physicsClientId=client)
         self.mass: float = dyn[0]
-        self.inertia: Vec3 = tuple(dyn[2])  # type: ignore[assignment]
+        self.inertia: Vec3 = tuple(dyn[2])
         self.max_thrust = airframe.max_thrust_per_motor_n
         self._xy = [(float(x), float(y)) for x, y in airframe.motor_positions_m]
         self._yaw_k = [-s * airframe.yaw_moment_per_thrust_m for s in airframe.motor_spin]

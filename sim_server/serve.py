@@ -17,7 +17,7 @@ from sim_server.app import create_app
 from sim_server.settings import SimServerSettings
 
 
-class _Gunicorn(BaseApplication):  # type: ignore[misc]
+class _Gunicorn(BaseApplication):
     def __init__(self, app: Flask, options: dict[str, Any]) -> None:
         self._app = app
         self._options = options

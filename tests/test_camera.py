@@ -24,7 +24,9 @@ def world() -> Iterator[World]:
     w.close()
 
 
-def place(world: World, position: tuple[float, float, float], rpy: tuple[float, float, float]) -> Quadrotor:
+def place(
+    world: World, position: tuple[float, float, float], rpy: tuple[float, float, float]
+) -> Quadrotor:
     drone = Quadrotor(world.client, load_airframe(), position, 0.0)
     p.resetBasePositionAndOrientation(
         drone.body, position, p.getQuaternionFromEuler(rpy), physicsClientId=world.client
@@ -55,7 +57,9 @@ def test_projection_matches_rendered_pixels_within_2px(world: World, seed: int) 
     # somewhere inside the view: a random ray within +-25 deg x +-18 deg of the axis
     ax, ay = np.radians(rng.uniform(-25, 25)), np.radians(rng.uniform(-18, 18))
     direction = (
-        np.array(pose.forward) + math.tan(ax) * np.array(pose.right) + math.tan(ay) * np.array(pose.up)
+        np.array(pose.forward)
+        + math.tan(ax) * np.array(pose.right)
+        + math.tan(ay) * np.array(pose.up)
     )
     target = np.array(pose.eye) + distance * direction / np.linalg.norm(direction)
     intruder_rpy = tuple(float(v) for v in np.radians(rng.uniform([-20, -20, -180], [20, 20, 180])))

@@ -153,8 +153,12 @@ def test_occlusion_scenario_hides_the_intruder_behind_buildings() -> None:
 
 
 def test_too_close_is_penalised_every_step() -> None:
-    env = make(seed=6, scenario="straight", spawn={"min_distance_m": 3.0, "max_distance_m": 3.0},
-               reward={"safety_distance_m": 5.0})
+    env = make(
+        seed=6,
+        scenario="straight",
+        spawn={"min_distance_m": 3.0, "max_distance_m": 3.0},
+        reward={"safety_distance_m": 5.0},
+    )
     _, info = env.reset()
     _, _, _, _, info = env.step([0.0, 0.0, 0.0, 0.0])
     assert info["too_close"] and info["reward_terms"]["penalty"] == pytest.approx(-50.0)

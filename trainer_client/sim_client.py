@@ -89,7 +89,9 @@ class SimClient:
         self, method: str, path: str, model: type[M] | None, body: BaseModel | None = None
     ) -> M | None:
         payload = body.model_dump_json(exclude_none=True).encode() if body is not None else None
-        status, _, data = self.request(method, path, payload, "application/json" if payload else None)
+        status, _, data = self.request(
+            method, path, payload, "application/json" if payload else None
+        )
         if status >= 400:
             try:
                 error = ErrorBody.model_validate_json(data)

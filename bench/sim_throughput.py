@@ -1,0 +1,147 @@
+"""Sim throughput, side by side in one run: in-process vs HTTP (single, batched).
+
+Prints one JSON object. The env is the default (oracle observations, 640x480
+camera intrinsics, dt 0.1 s, physics 240 Hz); actions are seeded random.
+Ratios are the figures to compare across machines: this machine is noisy.
+
+    python bench/sim_throughput.py [--steps N] [--batch 16]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+
+import numpy as np
+import requests
+
+from shared_schemas.config import EnvConfig
+from shared_schemas.sim import StepRequest, StepResult
+from sim_server.env import ChaseEnv
+from trainer_client.local_server import LocalSimServer
+from trainer_client.sim_client import SimClient
+
+CONFIG = EnvConfig(seed=0, lost_limit=100_000)  # episodes run to the step limit
+
+
+def actions(n: int) -> list[list[float]]:
+    return np.random.default_rng(0).uniform(-1.0, 1.0, (n, 4)).round(4).tolist()
+
+
+def in_process(steps: int) -> float:
+    env = ChaseEnv(CONFIG)
+    env.reset()
+    todo = actions(steps)
+    start = time.perf_counter()
+    for a in todo:
+        _, _, terminated, truncated, _ = env.step(a)
+        if terminated or truncated:
+            env.reset()
+    elapsed = time.perf_counter() - start
+    env.close()
+    return steps / elapsed
+
+
+def http_single(url: str, steps: int) -> float:
+    with SimClient(url) as client:
+        env_id = client.create_env(CONFIG).env_id
+        client.reset(env_id)
+        todo = actions(steps)
+        start = time.perf_counter()
+        for a in todo:
+            result = client.step(env_id, a)
+            if result.terminated or result.truncated:
+                client.reset(env_id)
+        elapsed = time.perf_counter() - start
+        client.delete_env(env_id)
+    return steps / elapsed
+
+
+def http_single_requests(url: str, steps: int) -> float:
+    """The same loop with a plain ``requests.Session`` client, for comparison."""
+    with SimClient(url) as client:
+        env_id = client.create_env(CONFIG).env_id
+        client.reset(env_id)
+    session = requests.Session()
+    todo = actions(steps)
+    start = time.perf_counter()
+    for a in todo:
+        body = StepRequest(action=a).model_dump_json()
+        r = session.post(
+            f"{url}/v1/envs/{env_id}/step",
+            data=body,
+            headers={"Content-Type": "application/json"},
+            timeout=30,
+        )
+        result = StepResult.model_validate_json(r.content)
+        if result.terminated or result.truncated:
+            session.post(f"{url}/v1/envs/{env_id}/reset", timeout=30)
+    elapsed = time.perf_counter() - start
+    session.close()
+    with SimClient(url) as client:
+        client.delete_env(env_id)
+    return steps / elapsed
+
+
+def http_batched(url: str, batches: int, batch: int) -> float:
+    with SimClient(url) as client:
+        ids = [
+            client.create_env(CONFIG.model_copy(update={"seed": i})).env_id for i in range(batch)
+        ]
+        for env_id in ids:
+            client.reset(env_id)
+        todo = actions(batches * batch)
+        start = time.perf_counter()
+        for b in range(batches):
+            chunk = todo[b * batch : (b + 1) * batch]
+            response = client.step_batch(dict(zip(ids, chunk, strict=True)))
+            for r in response.results:
+                if r.terminated or r.truncated:
+                    client.reset(r.env_id)
+        elapsed = time.perf_counter() - start
+        for env_id in ids:
+            client.delete_env(env_id)
+    return batches * batch / elapsed
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--steps", type=int, default=3000)
+    parser.add_argument("--batch", type=int, default=16)
+    args = parser.parse_args()
+    inproc = in_process(args.steps)
+    with LocalSimServer() as url:
+        http_single(url, 200)  # warm-up
+        single = http_single(url, args.steps)
+        plain = http_single_requests(url, args.steps // 2)
+        batched = http_batched(url, max(1, args.steps // args.batch), args.batch)
+    overhead_ms = (1.0 / single - 1.0 / inproc) * 1e3
+    print(
+        json.dumps(
+            {
+                "machine": {
+                    "cpu": platform.processor() or platform.machine(),
+                    "cores": os.cpu_count(),
+                    "python": platform.python_version(),
+                },
+                "steps": args.steps,
+                "in_process_steps_per_s": round(inproc, 1),
+                "http_single_steps_per_s": round(single, 1),
+                "http_single_requests_client_steps_per_s": round(plain, 1),
+                "http_batched_steps_per_s": round(batched, 1),
+                "batch_size": args.batch,
+                "ratio_batched_to_in_process": round(batched / inproc, 3),
+                "ratio_single_to_in_process": round(single / inproc, 3),
+                "single_step_http_overhead_ms": round(overhead_ms, 3),
+                "requests_client_extra_ms": round((1.0 / plain - 1.0 / single) * 1e3, 3),
+            },
+            indent=2,
+        )
+    )
+
+
+if __name__ == "__main__":
+    main()
