@@ -11,7 +11,7 @@ from enum import StrEnum
 from itertools import pairwise
 from typing import Annotated, Literal, Self
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
 """A float that refuses NaN and ±inf, so a bad number is a 422, not a crashed env."""
@@ -182,6 +182,11 @@ class EnvConfig(WireModel):
     action: ActionLimits = ActionLimits()
     spawn: SpawnConfig = SpawnConfig()
 
+    @field_validator("waypoints")
+    @classmethod
+    def _waypoints_usable(cls, value: list[Waypoint] | None) -> list[Waypoint] | None:
+        return None if value is None else check_waypoints(value)
+
     @model_validator(mode="after")
     def _consistent(self) -> Self:
         if self.physics_hz % self.autopilot_hz:
@@ -191,8 +196,6 @@ class EnvConfig(WireModel):
             raise ValueError(f"dt * autopilot_hz must be a whole number (got {updates:g})")
         if self.intruder_min_speed_mps > self.intruder_max_speed_mps:
             raise ValueError("intruder_min_speed_mps must not exceed intruder_max_speed_mps")
-        if self.waypoints is not None:
-            check_waypoints(self.waypoints)
         if self.scenario is ScenarioName.CUSTOM and self.waypoints is None:
             raise ValueError("scenario 'custom' needs waypoints")
         return self

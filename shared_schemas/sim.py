@@ -17,14 +17,22 @@ from __future__ import annotations
 
 from typing import Annotated, Literal
 
-from pydantic import Field
+from pydantic import Field, field_validator
 
-from shared_schemas.config import EnvConfig, FiniteFloat, ScenarioName, Waypoint, WireModel
+from shared_schemas.config import (
+    EnvConfig,
+    FiniteFloat,
+    ScenarioName,
+    Waypoint,
+    WireModel,
+    check_waypoints,
+)
 
 OBSERVATION_SIZE = 8
 ACTION_SIZE = 4
 
-ActionValue = Annotated[float, Field(ge=-1.0, le=1.0, allow_inf_nan=False)]
+ActionValue = Annotated[float, Field(ge=-1.0, le=1.0, allow_inf_nan=False, strict=True)]
+"""Strict: ``true`` or ``"0.5"`` is a client bug to report, not a number to guess."""
 Action = Annotated[list[ActionValue], Field(min_length=ACTION_SIZE, max_length=ACTION_SIZE)]
 Vec3 = tuple[FiniteFloat, FiniteFloat, FiniteFloat]
 
@@ -163,6 +171,11 @@ class ResetRequest(WireModel):
     seed: int | None = Field(None, ge=0, le=2**63 - 1)
     scenario: ScenarioName | None = None
     waypoints: list[Waypoint] | None = Field(None, max_length=10_000)
+
+    @field_validator("waypoints")
+    @classmethod
+    def _waypoints_usable(cls, value: list[Waypoint] | None) -> list[Waypoint] | None:
+        return None if value is None else check_waypoints(value)
 
 
 class ResetResponse(WireModel):

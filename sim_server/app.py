@@ -12,9 +12,9 @@ import time
 from typing import TypeVar
 
 import orjson
-from flask import Flask, Response, g, request
+from flask import Flask, Response, current_app, g, request
 from pydantic import BaseModel, ValidationError
-from werkzeug.exceptions import HTTPException
+from werkzeug.exceptions import HTTPException, RequestEntityTooLarge
 
 from shared_schemas.config import EnvConfig, ScenarioName
 from shared_schemas.openapi import SIM_ROUTES, build_openapi
@@ -66,6 +66,10 @@ def error_response(code: str, message: str, status: int, details: list[ErrorDeta
 def parse_body(model: type[M]) -> M:
     """The request body as ``model``; an empty body means ``{}`` (all defaults)."""
     data = request.get_data(cache=False)
+    limit = current_app.config["MAX_CONTENT_LENGTH"]
+    if request.content_length is None and len(data) >= limit:
+        # A chunked body is cut at the limit rather than refused: refuse it here.
+        raise RequestEntityTooLarge(f"the body is over the {limit} byte limit")
     if not data.strip():
         data = b"{}"
     elif request.mimetype != JSON:
@@ -137,7 +141,11 @@ def create_app(settings: SimServerSettings | None = None) -> Flask:
     @app.errorhandler(HTTPException)
     def _http(exc: HTTPException) -> Response:
         code = (exc.name or "error").lower().replace(" ", "_")
-        return error_response(code, exc.description or code, exc.code or 500, [])
+        response = error_response(code, exc.description or code, exc.code or 500, [])
+        for name, value in exc.get_headers():
+            if name.lower() != "content-type":  # keep e.g. Allow on a 405
+                response.headers[name] = value
+        return response
 
     @app.errorhandler(Exception)
     def _unexpected(exc: Exception) -> Response:

@@ -22,7 +22,13 @@ from typing import Any, SupportsFloat
 import gymnasium as gym
 import numpy as np
 
-from shared_schemas.config import TRAINING_SCENARIOS, EnvConfig, ScenarioName, Waypoint
+from shared_schemas.config import (
+    TRAINING_SCENARIOS,
+    EnvConfig,
+    ScenarioName,
+    Waypoint,
+    check_waypoints,
+)
 from shared_schemas.sim import (
     ACTION_SIZE,
     OBSERVATION_SIZE,
@@ -193,18 +199,24 @@ class ChaseEnv(gym.Env[np.ndarray, np.ndarray]):
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
         """Start an episode. ``options``: ``scenario`` and ``waypoints`` for this episode."""
+        options = options or {}
+        scenario = ScenarioName(options.get("scenario") or self.config.scenario)
+        waypoints = options.get("waypoints") or self.config.waypoints
+        if scenario is ScenarioName.CUSTOM:
+            # Checked before anything changes, so a refused reset leaves the episode as it was.
+            if not waypoints:
+                raise InvalidConfig("waypoints: scenario 'custom' needs waypoints")
+            try:
+                check_waypoints(waypoints)
+            except ValueError as exc:
+                raise InvalidConfig(f"waypoints: {exc}") from exc
         if seed is None and not self._seeded:
             seed = self.config.seed
         super().reset(seed=seed)
         self._seeded = True
-        options = options or {}
         rng = self.np_random
-        scenario = ScenarioName(options.get("scenario") or self.config.scenario)
-        waypoints = options.get("waypoints") or self.config.waypoints
         if scenario is ScenarioName.ANY:
             scenario = TRAINING_SCENARIOS[int(rng.integers(len(TRAINING_SCENARIOS)))]
-        if scenario is ScenarioName.CUSTOM and not waypoints:
-            raise InvalidConfig("scenario 'custom' needs waypoints")
         self.scenario = scenario
         chaser_pos, chaser_yaw, self.path = self._spawn(rng, scenario, waypoints)
         start: Reference = self.path.start_reference()

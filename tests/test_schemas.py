@@ -56,6 +56,8 @@ def test_invalid_configs_are_refused(bad: dict[str, object]) -> None:
         b'{"action": [1.5, 0, 0, 0]}',
         b'{"action": ["a", 0, 0, 0]}',
         b'{"action": [0, 0, 0, 0], "extra": 1}',
+        b'{"action": [true, 0, 0, 0]}',
+        b'{"action": ["0.5", 0, 0, 0]}',
     ],
 )
 def test_bad_actions_are_refused(payload: bytes) -> None:
