@@ -31,17 +31,21 @@ def actions(n: int) -> list[list[float]]:
     return np.random.default_rng(0).uniform(-1.0, 1.0, (n, 4)).round(4).tolist()
 
 
-def in_process(steps: int) -> float:
-    env = ChaseEnv(CONFIG)
-    env.reset()
+def in_process(steps: int, n_envs: int = 1) -> float:
+    """Gymnasium ``step`` calls, round-robin over ``n_envs`` envs in this process."""
+    envs = [ChaseEnv(CONFIG.model_copy(update={"seed": i})) for i in range(n_envs)]
+    for env in envs:
+        env.reset()
     todo = actions(steps)
     start = time.perf_counter()
-    for a in todo:
+    for k, a in enumerate(todo):
+        env = envs[k % n_envs]
         _, _, terminated, truncated, _ = env.step(a)
         if terminated or truncated:
             env.reset()
     elapsed = time.perf_counter() - start
-    env.close()
+    for env in envs:
+        env.close()
     return steps / elapsed
 
 
@@ -113,6 +117,7 @@ def main() -> None:
     parser.add_argument("--batch", type=int, default=16)
     args = parser.parse_args()
     inproc = in_process(args.steps)
+    inproc_many = in_process(args.steps, args.batch)
     with LocalSimServer() as url:
         http_single(url, 200)  # warm-up
         single = http_single(url, args.steps)
@@ -129,11 +134,13 @@ def main() -> None:
                 },
                 "steps": args.steps,
                 "in_process_steps_per_s": round(inproc, 1),
+                "in_process_many_envs_steps_per_s": round(inproc_many, 1),
                 "http_single_steps_per_s": round(single, 1),
                 "http_single_requests_client_steps_per_s": round(plain, 1),
                 "http_batched_steps_per_s": round(batched, 1),
                 "batch_size": args.batch,
                 "ratio_batched_to_in_process": round(batched / inproc, 3),
+                "ratio_batched_to_in_process_many_envs": round(batched / inproc_many, 3),
                 "ratio_single_to_in_process": round(single / inproc, 3),
                 "single_step_http_overhead_ms": round(overhead_ms, 3),
                 "requests_client_extra_ms": round((1.0 / plain - 1.0 / single) * 1e3, 3),
