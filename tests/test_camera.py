@@ -114,3 +114,22 @@ def test_render_shows_sky_above_and_ground_below(world: World) -> None:
     assert rgb.shape == (120, 160, 3) and rgb.dtype == np.uint8 and mask is None
     assert tuple(rgb[5, 80]) == SKY_RGB
     assert tuple(rgb[115, 80]) != SKY_RGB
+
+
+def test_egl_renderer_renders_or_is_refused_clearly() -> None:
+    from shared_schemas.config import EnvConfig
+    from sim_server.env import ChaseEnv
+    from sim_server.errors import RendererUnavailable
+    from sim_server.world import egl_available
+
+    config = EnvConfig(seed=0, camera=CameraConfig(width=160, height=120, renderer="egl"))
+    if not egl_available():
+        with pytest.raises(RendererUnavailable, match="libEGL"):
+            ChaseEnv(config)
+        return
+    env = ChaseEnv(config)
+    env.reset()
+    rgb = env.frame()
+    env.close()
+    assert rgb.shape == (120, 160, 3)
+    assert len(np.unique(rgb.reshape(-1, 3), axis=0)) > 2, "EGL frame is not blank"
