@@ -220,6 +220,12 @@ class VaryingSpeedPath(StraightPath):
 class ClosedFormPath(IntruderPath):
     """A path given by its offset (along, left, up) from the origin in the heading frame."""
 
+    def __init__(
+        self, origin: Vec3, heading: float, rng: np.random.Generator, speed: float
+    ) -> None:
+        super().__init__(origin, heading, rng)
+        self.speed = speed
+
     @abstractmethod
     def offset(self, t: float) -> tuple[Vec3, Vec3]:
         """Position and velocity offsets at ``t``, in the start heading's frame."""
@@ -249,8 +255,7 @@ class SinusoidalPath(ClosedFormPath):
     def __init__(
         self, origin: Vec3, heading: float, rng: np.random.Generator, speed: float = 5.0
     ) -> None:
-        super().__init__(origin, heading, rng)
-        self.speed = speed
+        super().__init__(origin, heading, rng, speed)
         self.phase = float(rng.uniform(0.0, 2.0 * math.pi))
         self.omega = 2.0 * math.pi / 60.0 * self.cycles_per_minute
 
@@ -267,8 +272,7 @@ class CircularPath(ClosedFormPath):
     def __init__(
         self, origin: Vec3, heading: float, rng: np.random.Generator, speed: float
     ) -> None:
-        super().__init__(origin, heading, rng)
-        self.speed = speed
+        super().__init__(origin, heading, rng, speed)
         self.radius = float(rng.uniform(25.0, 50.0))
         self.direction = 1.0 if rng.random() < 0.5 else -1.0
 
@@ -292,8 +296,7 @@ class OcclusionPath(ClosedFormPath):
     def __init__(
         self, origin: Vec3, heading: float, rng: np.random.Generator, speed: float = 6.0
     ) -> None:
-        super().__init__(origin, heading, rng)
-        self.speed = speed
+        super().__init__(origin, heading, rng, speed)
         self.side = 1.0 if rng.random() < 0.5 else -1.0
 
     def offset(self, t: float) -> tuple[Vec3, Vec3]:
