@@ -55,6 +55,9 @@ VELOCITY_BOUND_MPS = 50.0
 INTRUDER_POSITION_GAIN = 1.0
 INTRUDER_YAW_GAIN = 2.0
 INTRUDER_MAX_SPEED_MPS = 25.0
+INTRUDER_MAX_CLIMB_MPS = 5.0
+SIGHT_HEIGHT_M = 0.035
+"""Height of the motor points the occlusion rays aim at, body frame."""
 
 
 def observation_bounds(history: int) -> tuple[np.ndarray, np.ndarray]:
@@ -156,6 +159,9 @@ class ChaseEnv(gym.Env[np.ndarray, np.ndarray]):
             math.radians(a.max_yaw_rate_dps),
         )
         self._autopilot_dt = 1.0 / config.autopilot_hz
+        self._sight_points: list[Vec3] = [
+            (x, y, SIGHT_HEIGHT_M) for x, y in self.airframe.motor_positions_m
+        ]
         self.episode = 0
         self.step_count = 0
         self.time_s = 0.0
@@ -237,7 +243,7 @@ class ChaseEnv(gym.Env[np.ndarray, np.ndarray]):
         # The intruder's paths do not plan around random buildings: let it pass them.
         self.world.ignore_collisions(self.intruder.body, self._random_buildings)
         self.chaser_ctl = GuidedController(self.chaser, af.guided, limits.max_vertical_mps)
-        self.intruder_ctl = GuidedController(self.intruder, af.guided, 5.0)
+        self.intruder_ctl = GuidedController(self.intruder, af.guided, INTRUDER_MAX_CLIMB_MPS)
         self.intruder_ctl.reset_target(start.velocity, self.intruder.read().yaw)
         self._hull = hull_points(c, self.intruder.body)
         self._path_memory = PathMemory()
@@ -337,7 +343,7 @@ class ChaseEnv(gym.Env[np.ndarray, np.ndarray]):
         occluded = False
         if box is not None:
             sight = [intruder.position] + [
-                self._world_point(intruder, m) for m in self._motor_points()
+                self._world_point(intruder, m) for m in self._sight_points
             ]
             if not self.camera.line_of_sight(self.world.client, pose, self.intruder.body, sight):
                 occluded = True
@@ -377,9 +383,6 @@ class ChaseEnv(gym.Env[np.ndarray, np.ndarray]):
             chaser=chaser,
             intruder=intruder,
         )
-
-    def _motor_points(self) -> list[tuple[float, float, float]]:
-        return [(x, y, 0.035) for x, y in self.airframe.motor_positions_m]
 
     @staticmethod
     def _world_point(state: RigidState, local: Vec3) -> Vec3:
