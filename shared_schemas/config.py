@@ -11,7 +11,7 @@ from enum import StrEnum
 from itertools import pairwise
 from typing import Annotated, Literal, Self
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, model_validator
 
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
 """A float that refuses NaN and ±inf, so a bad number is a 422, not a crashed env."""
@@ -69,6 +69,10 @@ def check_waypoints(waypoints: list[Waypoint]) -> list[Waypoint]:
     if any(b <= a for a, b in pairwise(times)):
         raise ValueError("waypoint times must be strictly increasing")
     return waypoints
+
+
+Waypoints = Annotated[list[Waypoint], AfterValidator(check_waypoints), Field(max_length=10_000)]
+"""A usable custom path: at least two points, times strictly increasing."""
 
 
 class CameraConfig(WireModel):
@@ -174,18 +178,11 @@ class EnvConfig(WireModel):
     wind_mps: tuple[FiniteFloat, FiniteFloat, FiniteFloat] = Field(
         (0.0, 0.0, 0.0), description="steady wind, world frame, m/s"
     )
-    waypoints: list[Waypoint] | None = Field(
-        None, description="timed path of the 'custom' scenario", max_length=10_000
-    )
+    waypoints: Waypoints | None = Field(None, description="timed path of the 'custom' scenario")
     camera: CameraConfig = CameraConfig()
     reward: RewardConfig = RewardConfig()
     action: ActionLimits = ActionLimits()
     spawn: SpawnConfig = SpawnConfig()
-
-    @field_validator("waypoints")
-    @classmethod
-    def _waypoints_usable(cls, value: list[Waypoint] | None) -> list[Waypoint] | None:
-        return None if value is None else check_waypoints(value)
 
     @model_validator(mode="after")
     def _consistent(self) -> Self:

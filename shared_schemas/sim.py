@@ -17,15 +17,14 @@ from __future__ import annotations
 
 from typing import Annotated, Literal
 
-from pydantic import Field, field_validator
+from pydantic import Field
 
 from shared_schemas.config import (
     EnvConfig,
     FiniteFloat,
     ScenarioName,
-    Waypoint,
+    Waypoints,
     WireModel,
-    check_waypoints,
 )
 
 OBSERVATION_SIZE = 8
@@ -170,12 +169,7 @@ class ResetRequest(WireModel):
 
     seed: int | None = Field(None, ge=0, le=2**63 - 1)
     scenario: ScenarioName | None = None
-    waypoints: list[Waypoint] | None = Field(None, max_length=10_000)
-
-    @field_validator("waypoints")
-    @classmethod
-    def _waypoints_usable(cls, value: list[Waypoint] | None) -> list[Waypoint] | None:
-        return None if value is None else check_waypoints(value)
+    waypoints: Waypoints | None = None
 
 
 class ResetResponse(WireModel):

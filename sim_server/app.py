@@ -35,7 +35,7 @@ from shared_schemas.sim import (
 )
 from shared_schemas.version import PACKAGE_VERSION, PROTOCOL_VERSION
 from sim_server.env import ChaseEnv
-from sim_server.errors import EpisodeOver, InvalidConfig, SimError
+from sim_server.errors import EpisodeOver, InvalidConfig, SimError, UnsupportedMediaType
 from sim_server.imaging import MEDIA_TYPES, TRUE_BOX_BGR, draw_box, encode
 from sim_server.metrics import SimMetrics
 from sim_server.registry import EnvRegistry, Reaper
@@ -47,11 +47,6 @@ log = logging.getLogger("chaser.sim")
 M = TypeVar("M", bound=BaseModel)
 
 JSON = "application/json"
-
-
-class UnsupportedMediaType(SimError):
-    status = 415
-    code = "unsupported_media_type"
 
 
 def json_response(model: BaseModel, status: int = 200) -> Response:

@@ -247,7 +247,6 @@ class ChaseEnv(gym.Env[np.ndarray, np.ndarray]):
         self.intruder_ctl.reset_target(start.velocity, self.intruder.read().yaw)
         self._hull = hull_points(c, self.intruder.body)
         self._path_memory = PathMemory()
-        self._path_memory.add(start.position)
         self._setpoint = [0.0, 0.0, 0.0, 0.0]
         self._steps_lost = 0
         self.episode += 1
@@ -311,8 +310,6 @@ class ChaseEnv(gym.Env[np.ndarray, np.ndarray]):
         self.step_count += 1
         self.time_s = self.step_count * self.config.dt
 
-        intruder_now = self.intruder.read()
-        self._path_memory.add(intruder_now.position)
         outcome = self._observe()
         outcome.truncated = not outcome.terminated and self.step_count >= self.config.max_steps
         self._done = outcome.terminated or outcome.truncated
@@ -336,8 +333,10 @@ class ChaseEnv(gym.Env[np.ndarray, np.ndarray]):
         self.intruder_ctl.command((v[0], v[1], v[2]), yaw_rate, self.time_s)
 
     def _observe(self) -> StepOutcome:
+        """Look, score and record; also extends the intruder's flown path by where it is."""
         chaser = self.chaser.read()
         intruder = self.intruder.read()
+        self._path_memory.add(intruder.position)
         pose = self.camera.pose(chaser)
         box = self.camera.project_hull(pose, self._hull, intruder)
         occluded = False
@@ -421,20 +420,19 @@ class ChaseEnv(gym.Env[np.ndarray, np.ndarray]):
             return None
         return self.frame()
 
-    def frame(self, segmentation: bool = False) -> np.ndarray:
-        """The chaser's camera image now (H x W x 3 RGB)."""
+    def _render(self, segmentation: bool) -> tuple[np.ndarray, np.ndarray | None]:
         if self._outcome is None:
             raise EpisodeOver("reset the env first")
-        rgb, _ = self.camera.render(self.world.client, self.camera.pose(self.chaser.read()))
-        return rgb
+        pose = self.camera.pose(self.chaser.read())
+        return self.camera.render(self.world.client, pose, segmentation=segmentation)
+
+    def frame(self) -> np.ndarray:
+        """The chaser's camera image now (H x W x 3 RGB)."""
+        return self._render(segmentation=False)[0]
 
     def segmentation(self) -> np.ndarray:
         """Body ids per pixel of the current camera image (for tests and datasets)."""
-        if self._outcome is None:
-            raise EpisodeOver("reset the env first")
-        _, mask = self.camera.render(
-            self.world.client, self.camera.pose(self.chaser.read()), segmentation=True
-        )
+        mask = self._render(segmentation=True)[1]
         assert mask is not None
         return mask
 

@@ -35,6 +35,11 @@ class InvalidConfig(SimError):
     code = "invalid_config"
 
 
+class UnsupportedMediaType(SimError):
+    status = 415
+    code = "unsupported_media_type"
+
+
 class RendererUnavailable(SimError):
     status = 422
     code = "renderer_unavailable"

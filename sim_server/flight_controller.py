@@ -95,7 +95,10 @@ class GuidedController:
 
         # PI velocity loop with drag feed-forward (unrolled: this runs per autopilot tick).
         v = state.velocity
-        drag = self.vehicle.drag_acceleration(v)
+        # Feed-forward: the acceleration that cancels drag at the current velocity.
+        fd = self.vehicle.drag_force(v)
+        inv_mass = 1.0 / self.vehicle.mass
+        drag = (-fd[0] * inv_mass, -fd[1] * inv_mass, -fd[2] * inv_mass)
         limit = g.integrator_limit_mps2
         ix, iy, iz = self._integral
         ex, ey, ez = self.target[0] - v[0], self.target[1] - v[1], self.target[2] - v[2]

@@ -385,6 +385,7 @@ class MixedPath(IntruderPath):
         self.segment = 0
         self.segment_start = 0.0
         self.current = self._make(0, origin, heading)
+        self._last = self.current.start_reference()
 
     def _make(self, index: int, origin: Vec3, heading: float) -> IntruderPath:
         name, speed, _ = MIXED_SCHEDULE[index]
@@ -399,12 +400,12 @@ class MixedPath(IntruderPath):
     def advance(self, t: float, dt: float, chaser: Vec3) -> Reference:
         end_step = MIXED_SCHEDULE[self.segment][2]
         if t + dt > end_step * self.dt + 1e-9 and self.segment < len(MIXED_SCHEDULE) - 1:
-            here = self.current.advance(t - self.segment_start, 0.0, chaser)
-            vx, vy, _ = here.velocity
+            vx, vy, _ = self._last.velocity
             self.segment += 1
             self.segment_start = t
-            self.current = self._make(self.segment, here.position, math.atan2(vy, vx))
-        return self.current.advance(t - self.segment_start, dt, chaser)
+            self.current = self._make(self.segment, self._last.position, math.atan2(vy, vx))
+        self._last = self.current.advance(t - self.segment_start, dt, chaser)
+        return self._last
 
 
 def make_path(

@@ -121,17 +121,8 @@ class Quadrotor:
             ty -= x * fi
             tz += k * fi
         r = state.rotation
-        wx, wy, wz = self.wind
-        vx = state.velocity[0] - wx
-        vy = state.velocity[1] - wy
-        vz = state.velocity[2] - wz
-        ch = self.airframe.drag_horizontal_n_per_mps2 * math.hypot(vx, vy)
-        cv = self.airframe.drag_vertical_n_per_mps2 * abs(vz)
-        force = (
-            r[2] * total - ch * vx,
-            r[5] * total - ch * vy,
-            r[8] * total - cv * vz,
-        )
+        dx, dy, dz = self.drag_force(state.velocity)
+        force = (r[2] * total + dx, r[5] * total + dy, r[8] * total + dz)
         torque = (
             r[0] * tx + r[1] * ty + r[2] * tz,
             r[3] * tx + r[4] * ty + r[5] * tz,
@@ -142,13 +133,13 @@ class Quadrotor:
         )
         p.applyExternalTorque(self.body, -1, torque, p.WORLD_FRAME, physicsClientId=self.client)
 
-    def drag_acceleration(self, velocity: Vec3) -> Vec3:
-        """The acceleration drag costs at ``velocity``: the controller's feed-forward."""
+    def drag_force(self, velocity: Vec3) -> Vec3:
+        """Quadratic air drag at ``velocity`` (world frame) against the wind, N."""
         wx, wy, wz = self.wind
         vx, vy, vz = velocity[0] - wx, velocity[1] - wy, velocity[2] - wz
-        ch = self.airframe.drag_horizontal_n_per_mps2 * math.hypot(vx, vy) / self.mass
-        cv = self.airframe.drag_vertical_n_per_mps2 * abs(vz) / self.mass
-        return (ch * vx, ch * vy, cv * vz)
+        ch = self.airframe.drag_horizontal_n_per_mps2 * math.hypot(vx, vy)
+        cv = self.airframe.drag_vertical_n_per_mps2 * abs(vz)
+        return (-ch * vx, -ch * vy, -cv * vz)
 
 
 HULL_RIM_POINTS = 16

@@ -17,20 +17,6 @@ from sim_server.app import create_app
 from sim_server.settings import SimServerSettings
 
 
-class _Gunicorn(BaseApplication):
-    def __init__(self, app: Flask, options: dict[str, Any]) -> None:
-        self._app = app
-        self._options = options
-        super().__init__()
-
-    def load_config(self) -> None:
-        for key, value in self._options.items():
-            self.cfg.set(key, value)
-
-    def load(self) -> Flask:
-        return self._app
-
-
 def gunicorn_options(settings: SimServerSettings) -> dict[str, Any]:
     return {
         "bind": f"{settings.host}:{settings.port}",
@@ -45,20 +31,24 @@ def gunicorn_options(settings: SimServerSettings) -> dict[str, Any]:
     }
 
 
-def serve(settings: SimServerSettings) -> None:
-    """Run until SIGINT/SIGTERM. The app (and its envs) are built in the worker."""
-    _LazyGunicorn(settings).run()
-
-
-class _LazyGunicorn(_Gunicorn):
+class SimGunicorn(BaseApplication):
     """Builds the app on first load, inside the worker, so its reaper thread lives there."""
 
     def __init__(self, settings: SimServerSettings) -> None:
         self._settings = settings
-        self._built: Flask | None = None
-        super().__init__(None, gunicorn_options(settings))  # type: ignore[arg-type]
+        self._app: Flask | None = None
+        super().__init__()
+
+    def load_config(self) -> None:
+        for key, value in gunicorn_options(self._settings).items():
+            self.cfg.set(key, value)
 
     def load(self) -> Flask:
-        if self._built is None:
-            self._built = create_app(self._settings)
-        return self._built
+        if self._app is None:
+            self._app = create_app(self._settings)
+        return self._app
+
+
+def serve(settings: SimServerSettings) -> None:
+    """Run until SIGINT/SIGTERM."""
+    SimGunicorn(settings).run()

@@ -6,7 +6,6 @@ want a real server process (gunicorn) rather than an in-process test client.
 
 from __future__ import annotations
 
-import os
 import signal
 import socket
 import subprocess
@@ -38,9 +37,7 @@ class LocalSimServer:
     def start(self) -> str:
         cmd = [sys.executable, "-m", "chaser", "sim", "serve", "--port", str(self.port)]
         log = open(self.log_path, "ab") if self.log_path else subprocess.DEVNULL  # noqa: SIM115
-        self.process = subprocess.Popen(
-            [*cmd, *self.extra_args], stdout=log, stderr=log, env={**os.environ}
-        )
+        self.process = subprocess.Popen([*cmd, *self.extra_args], stdout=log, stderr=log)
         deadline = time.monotonic() + START_TIMEOUT_S
         with SimClient(self.url, timeout_s=2.0) as client:
             while time.monotonic() < deadline:
