@@ -51,6 +51,17 @@ TRAINING_SCENARIOS: tuple[ScenarioName, ...] = (
 )
 """The named behaviours ``any`` draws from, one per episode (paper §5.1)."""
 
+MIXED_SCHEDULE: tuple[tuple[ScenarioName, float, int], ...] = (
+    (ScenarioName.STRAIGHT, 5.0, 2000),
+    (ScenarioName.ZIGZAG, 5.0, 6000),
+    (ScenarioName.SINUSOIDAL, 5.0, 10000),
+    (ScenarioName.ZIGZAG, 10.0, 12000),
+    (ScenarioName.VARYING_SPEED, 0.0, 14000),
+    (ScenarioName.RANDOM, 0.0, 17500),
+)
+"""Paper §6.5's evaluation track: (behaviour, speed or 0 for the range, end step)."""
+MIXED_STEPS = MIXED_SCHEDULE[-1][2]
+
 
 class Waypoint(WireModel):
     """A timed point of a ``custom`` intruder path, world frame (x east, y north, z up)."""

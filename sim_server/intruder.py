@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from shared_schemas.config import EnvConfig, ScenarioName, Waypoint
+from shared_schemas.config import MIXED_SCHEDULE, EnvConfig, ScenarioName, Waypoint
 from sim_server.flight_controller import wrap_angle
 from sim_server.world import Building
 
@@ -355,17 +355,6 @@ class WaypointPath(IntruderPath):
 
     def advance(self, t: float, dt: float, chaser: Vec3) -> Reference:
         return self._at(t + dt)
-
-
-MIXED_SCHEDULE: tuple[tuple[ScenarioName, float, int], ...] = (
-    (ScenarioName.STRAIGHT, 5.0, 2000),
-    (ScenarioName.ZIGZAG, 5.0, 6000),
-    (ScenarioName.SINUSOIDAL, 5.0, 10000),
-    (ScenarioName.ZIGZAG, 10.0, 12000),
-    (ScenarioName.VARYING_SPEED, 0.0, 14000),
-    (ScenarioName.RANDOM, 0.0, 17500),
-)
-"""Paper §6.5's evaluation track: (behaviour, speed or 0 for the range, end step)."""
 
 
 class MixedPath(IntruderPath):

@@ -1,8 +1,12 @@
-"""``chaser demo`` (and, with the trainer, ``chaser train`` / ``chaser eval``)."""
+"""``chaser demo``, ``chaser train`` and ``chaser eval``."""
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import json
+from collections.abc import Iterator
+from pathlib import Path
 
 from shared_schemas.config import ScenarioName
 
@@ -20,8 +24,117 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
     demo.add_argument("--out", default="runs/demo", help="where the frames go")
     demo.set_defaults(func=_demo)
 
+    train = subparsers.add_parser("train", help="train a DDPG policy against sim servers")
+    train.add_argument(
+        "--sim",
+        help="comma-separated sim server URLs; default: start one on loopback for the run",
+    )
+    train.add_argument("--envs", type=int, help="envs in total (default 4)")
+    train.add_argument("--steps", type=int, help="env transitions (default 200000)")
+    train.add_argument("--out", help="run directory (default runs/train)")
+    train.add_argument("--seed", type=int)
+    train.add_argument("--device", help="torch device: cpu (default) or cuda")
+    train.add_argument("--threads", type=int, help="torch CPU threads (default 2)")
+    train.add_argument("--config", help="a JSON TrainConfig; the flags above override its fields")
+    train.add_argument("--resume", action="store_true", help="continue the run in --out")
+    train.add_argument("--no-progress", action="store_true", help="no progress bar")
+    train.set_defaults(func=_train)
+
+    ev = subparsers.add_parser("eval", help="evaluate a policy (and the PID) on the scenarios")
+    ev.add_argument("--policy", default="shipped", help="policy.pt, a run dir, shipped, or pid")
+    ev.add_argument("--compare", help="a second controller to fly the same episodes (pid)")
+    ev.add_argument("--sim", help="comma-separated sim server URLs; default: start one")
+    ev.add_argument("--obs", default="oracle", choices=["oracle", "detector"])
+    ev.add_argument(
+        "--scenario",
+        default="all",
+        help="NAME, all, mixed, endurance or custom:FILE.json; comma-separated for several",
+    )
+    ev.add_argument("--episodes", type=int, default=5, help="episodes per named scenario")
+    ev.add_argument("--out", default="runs/eval")
+    ev.add_argument("--seed", type=int, help="evaluation seed base (default: EVAL_SEED)")
+    ev.add_argument("--train-run", help="training run dir for the training-curve figure")
+    ev.add_argument("--no-frames", action="store_true", help="skip the FOV snapshots")
+    ev.add_argument("--json", action="store_true", help="print per-scenario metrics as JSON")
+    ev.set_defaults(func=_eval)
+
 
 def _demo(args: argparse.Namespace) -> int:
     from trainer_client.demo import main
 
     return main(args)
+
+
+@contextlib.contextmanager
+def sim_urls(spec: str | None) -> Iterator[list[str]]:
+    """The given URLs, or one local sim server for as long as the block runs."""
+    if spec:
+        yield [u.strip() for u in spec.split(",") if u.strip()]
+        return
+    from trainer_client.local_server import LocalSimServer
+
+    print("no --sim given: starting a sim server on loopback")
+    with LocalSimServer() as url:
+        yield [url]
+
+
+def _train(args: argparse.Namespace) -> int:
+    from trainer_client.training import TrainConfig, run
+
+    base = json.loads(Path(args.config).read_text()) if args.config else {}
+    flags = {
+        "envs": args.envs,
+        "steps": args.steps,
+        "out": args.out,
+        "seed": args.seed,
+        "device": args.device,
+        "threads": args.threads,
+    }
+    base.update({k: v for k, v in flags.items() if v is not None})
+    if args.no_progress:
+        base["progress"] = False
+    with sim_urls(args.sim) as urls:
+        config = TrainConfig.model_validate({**base, "sims": urls})
+        summary = run(config, resume=args.resume)
+    print(json.dumps(summary, indent=2))
+    return 0
+
+
+def _eval(args: argparse.Namespace) -> int:
+    from trainer_client.evaluate import EvalConfig, EvalError, evaluate
+
+    fields = {
+        "policy": args.policy,
+        "compare": args.compare,
+        "obs": args.obs,
+        "scenarios": [x.strip() for x in args.scenario.split(",") if x.strip()],
+        "episodes": args.episodes,
+        "out": args.out,
+        "train_run": args.train_run,
+        "frames": not args.no_frames,
+    }
+    if args.seed is not None:
+        fields["seed"] = args.seed
+    with sim_urls(args.sim) as urls:
+        try:
+            metrics = evaluate(EvalConfig.model_validate({**fields, "sims": urls}))
+        except EvalError as exc:
+            print(f"chaser eval: {exc}")
+            return 2
+    per_scenario = {name: entry["scenarios"] for name, entry in metrics["controllers"].items()}
+    if args.json:
+        print(json.dumps(per_scenario, indent=2))
+    else:
+        print_summary(per_scenario)
+        print(f"report: {metrics['report']}")
+    return 0
+
+
+def print_summary(per_scenario: dict[str, dict[str, dict[str, float]]]) -> None:
+    """Tracking accuracy per scenario, one column per controller."""
+    names = list(per_scenario)
+    scenarios = list(next(iter(per_scenario.values())))
+    print(f"{'scenario':<16}" + "".join(f"{n:>10}" for n in names) + "   (tracking accuracy)")
+    for s in scenarios:
+        cells = "".join(f"{100 * per_scenario[n][s]['tracking_accuracy']:>9.1f}%" for n in names)
+        print(f"{s:<16}{cells}")

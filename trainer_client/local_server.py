@@ -6,6 +6,7 @@ want a real server process (gunicorn) rather than an in-process test client.
 
 from __future__ import annotations
 
+import os
 import signal
 import socket
 import subprocess
@@ -13,7 +14,7 @@ import sys
 import time
 from pathlib import Path
 
-from trainer_client.sim_client import SimClient
+from trainer_client.sim_client import RetryPolicy, SimClient, SimUnavailable
 
 START_TIMEOUT_S = 60.0
 
@@ -27,8 +28,13 @@ def free_port(host: str = "127.0.0.1") -> int:
 class LocalSimServer:
     """``with LocalSimServer() as url:`` runs ``chaser sim serve`` until the block ends."""
 
-    def __init__(self, extra_args: list[str] | None = None, log_path: Path | None = None) -> None:
-        self.port = free_port()
+    def __init__(
+        self,
+        extra_args: list[str] | None = None,
+        log_path: Path | None = None,
+        port: int | None = None,
+    ) -> None:
+        self.port = port or free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         self.extra_args = extra_args or []
         self.log_path = log_path
@@ -37,19 +43,28 @@ class LocalSimServer:
     def start(self) -> str:
         cmd = [sys.executable, "-m", "chaser", "sim", "serve", "--port", str(self.port)]
         log = open(self.log_path, "ab") if self.log_path else subprocess.DEVNULL  # noqa: SIM115
-        self.process = subprocess.Popen([*cmd, *self.extra_args], stdout=log, stderr=log)
+        # Its own process group, so ``kill`` takes gunicorn's worker down with the master.
+        self.process = subprocess.Popen(
+            [*cmd, *self.extra_args], stdout=log, stderr=log, start_new_session=True
+        )
         deadline = time.monotonic() + START_TIMEOUT_S
-        with SimClient(self.url, timeout_s=2.0) as client:
+        with SimClient(self.url, timeout_s=2.0, retry=RetryPolicy(attempts=1)) as client:
             while time.monotonic() < deadline:
                 if self.process.poll() is not None:
                     raise RuntimeError(f"sim server exited with {self.process.returncode}")
                 try:
                     client.health()
                     return self.url
-                except OSError:
+                except SimUnavailable:
                     time.sleep(0.1)
         self.stop()
         raise RuntimeError(f"sim server on port {self.port} did not answer in {START_TIMEOUT_S} s")
+
+    def kill(self) -> None:
+        """Die at once (SIGKILL), as a crashed or unplugged host would."""
+        if self.process is not None and self.process.poll() is None:
+            os.killpg(self.process.pid, signal.SIGKILL)
+            self.process.wait(timeout=5)
 
     def stop(self) -> None:
         if self.process is None or self.process.poll() is not None:

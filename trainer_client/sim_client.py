@@ -4,15 +4,23 @@
 about 1.2 ms a call on these machines, which would dominate a 0.3 ms env step.
 Bodies are built and parsed by the ``shared_schemas`` models (pydantic's Rust
 JSON), so the client and the server cannot disagree about the format.
+
+Connection failures are retried with exponential backoff only where the request
+cannot have reached the server (refused, or the kept-alive socket was found closed
+before anything was read); a step that may have been applied is never sent twice.
+When the retries run out the client raises ``SimUnavailable``, which the vector
+env turns into "move these envs to another server".
 """
 
 from __future__ import annotations
 
 import http.client
+import socket
+import time
 import urllib.parse
 from typing import TypeVar
 
-from pydantic import BaseModel, ValidationError
+from pydantic import BaseModel, Field, ValidationError
 
 from shared_schemas.config import EnvConfig, ScenarioName, Waypoint
 from shared_schemas.sim import (
@@ -32,7 +40,31 @@ from shared_schemas.sim import (
 
 M = TypeVar("M", bound=BaseModel)
 
+# The kept-alive socket was closed by the server while idle: reopen and send again.
 RECONNECT_ERRORS = (http.client.RemoteDisconnected, ConnectionResetError, BrokenPipeError)
+# Nothing was sent: safe to retry any request after a pause.
+NOT_SENT_ERRORS = (ConnectionRefusedError, socket.gaierror)
+
+
+class RetryPolicy(BaseModel):
+    """How long a client keeps trying a server that does not answer."""
+
+    attempts: int = Field(4, ge=1, le=100, description="tries per request")
+    backoff_s: float = Field(0.1, gt=0, le=60, description="first pause; doubles each try")
+    max_backoff_s: float = Field(2.0, gt=0, le=600)
+
+    def pauses(self) -> list[float]:
+        """The pauses between tries, in order."""
+        return [min(self.max_backoff_s, self.backoff_s * 2**i) for i in range(self.attempts - 1)]
+
+
+class SimUnavailable(Exception):
+    """The server could not be reached (or stopped answering) after the retries."""
+
+    def __init__(self, url: str, reason: str) -> None:
+        super().__init__(f"sim server {url} unavailable: {reason}")
+        self.url = url
+        self.reason = reason
 
 
 class SimClientError(Exception):
@@ -46,7 +78,9 @@ class SimClientError(Exception):
 
 
 class SimClient:
-    def __init__(self, base_url: str, timeout_s: float = 30.0) -> None:
+    def __init__(
+        self, base_url: str, timeout_s: float = 30.0, retry: RetryPolicy | None = None
+    ) -> None:
         url = urllib.parse.urlsplit(base_url)
         if url.scheme != "http" or not url.hostname:
             raise ValueError(f"expected http://host:port, got {base_url!r}")
@@ -54,6 +88,7 @@ class SimClient:
         self.host = url.hostname
         self.port = url.port or 80
         self.timeout_s = timeout_s
+        self.retry = retry or RetryPolicy()
         self._conn: http.client.HTTPConnection | None = None
 
     def _connection(self) -> http.client.HTTPConnection:
@@ -64,22 +99,35 @@ class SimClient:
     def request(
         self, method: str, path: str, body: bytes | None = None, content_type: str | None = None
     ) -> tuple[int, str, bytes]:
-        """One request; a keep-alive connection the server closed is reopened once."""
+        """One request, retried while it cannot have reached the server.
+
+        Raises ``SimUnavailable`` when the server is unreachable after the retries,
+        or when the connection broke after the request may have been applied.
+        """
         headers = {"Content-Type": content_type} if content_type else {}
-        for attempt in (0, 1):
+        pauses = [*self.retry.pauses(), None]
+        reopened = False
+        for pause in pauses:
             conn = self._connection()
             try:
                 conn.request(method, path, body=body, headers=headers)
                 response = conn.getresponse()
                 data = response.read()
-            except RECONNECT_ERRORS:
+            except RECONNECT_ERRORS as exc:
                 self.close()
-                if attempt:
-                    raise
+                if not reopened:
+                    reopened = True  # the idle keep-alive socket was stale
+                    continue
+                raise SimUnavailable(self.base_url, f"{type(exc).__name__}: {exc}") from exc
+            except NOT_SENT_ERRORS as exc:
+                self.close()
+                if pause is None:
+                    raise SimUnavailable(self.base_url, f"{type(exc).__name__}: {exc}") from exc
+                time.sleep(pause)
                 continue
-            except (OSError, http.client.HTTPException):
+            except (OSError, http.client.HTTPException) as exc:
                 self.close()
-                raise
+                raise SimUnavailable(self.base_url, f"{type(exc).__name__}: {exc}") from exc
             if response.will_close:
                 self.close()
             return response.status, response.getheader("Content-Type", ""), data

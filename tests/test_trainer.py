@@ -1,0 +1,329 @@
+"""The trainer side: the remote env and vector env against real sim servers on loopback,
+DDPG on a task small enough to learn in seconds, exact checkpoints, a killed and
+resumed training process, and a sim server that dies in the middle of training.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from gymnasium.utils.env_checker import check_env
+
+from shared_schemas.config import EnvConfig
+from trainer_client.ddpg import DDPG, DDPGConfig
+from trainer_client.local_server import LocalSimServer
+from trainer_client.noise import OUNoise
+from trainer_client.remote_env import RemoteChaseEnv
+from trainer_client.replay import ReplayBuffer
+from trainer_client.sim_client import RetryPolicy
+from trainer_client.training import CHECKPOINT_NAME, TrainConfig, Trainer
+from trainer_client.vector_env import RemoteVectorEnv
+
+FAST_RETRY = RetryPolicy(attempts=2, backoff_s=0.05, max_backoff_s=0.1)
+# An episode that does not end by itself during a test.
+LONG = EnvConfig(scenario="straight", lost_limit=100_000)
+
+
+@pytest.fixture(scope="module")
+def servers() -> Iterator[list[str]]:
+    with LocalSimServer() as a, LocalSimServer() as b:
+        yield [a, b]
+
+
+def _tiny_train_config(out: Path, sims: list[str], steps: int, **fields: object) -> TrainConfig:
+    ddpg = DDPGConfig(hidden=[32, 32], batch_size=16, warmup_steps=32, buffer_size=5000)
+    return TrainConfig(
+        sims=sims,
+        envs=2,
+        steps=steps,
+        out=out,
+        seed=3,
+        threads=1,
+        checkpoint_every=100,
+        log_every=50,
+        tensorboard=False,
+        progress=False,
+        ddpg=ddpg,
+        **fields,  # type: ignore[arg-type]
+    )
+
+
+# ---- remote env and vector env -------------------------------------------------------
+
+
+def test_remote_env_passes_gymnasium_check(servers: list[str]) -> None:
+    env = RemoteChaseEnv(servers[0], EnvConfig(scenario="zigzag"))
+    try:
+        check_env(env, skip_render_check=True)
+        state, info = env.reset(seed=5)
+        assert state.shape == (5, 8)
+        assert env.observation_space.contains(state)
+        _, reward, _, _, info = env.step(np.array([0.3, 0.0, 0.0, 0.0], dtype=np.float32))
+        terms = info["reward_terms"]
+        expected = 0.4 * terms["track"] + 0.4 * terms["align"] + 0.2 * terms["penalty"]
+        assert float(reward) == pytest.approx(expected)
+    finally:
+        env.close()
+
+
+def test_vector_env_spreads_envs_and_steps_all_servers(servers: list[str]) -> None:
+    vec = RemoteVectorEnv(servers, 4, LONG, seed=1)
+    try:
+        assert [s.server for s in vec.slots] == [0, 1, 0, 1]
+        states, _ = vec.reset()
+        assert states.shape == (4, 5, 8)
+        for _ in range(3):
+            states, rewards, _, _, infos = vec.step(np.zeros((4, 4)))
+        assert rewards.shape == (4,) and np.isfinite(rewards).all()
+        assert not infos["lost"].any()
+        assert [r.info.step for r in vec.results if r is not None] == [3, 3, 3, 3]
+    finally:
+        vec.close()
+
+
+def test_vector_env_autoreset_keeps_final_state(servers: list[str]) -> None:
+    vec = RemoteVectorEnv(servers[:1], 2, EnvConfig(scenario="straight", max_steps=3), seed=2)
+    try:
+        vec.reset()
+        for _ in range(2):
+            vec.step(np.zeros((2, 4)))
+        states, _, term, trunc, infos = vec.step(np.zeros((2, 4)))
+        assert trunc.all() and not term.any()
+        assert infos["_final_obs"].all()
+        # The returned state starts the next episode; the final one is the episode's last.
+        assert not np.array_equal(states, infos["final_obs"])
+        assert [s.episodes for s in vec.slots] == [2, 2]
+    finally:
+        vec.close()
+
+
+def test_vector_env_without_autoreset_plays_one_episode_per_slot(servers: list[str]) -> None:
+    config = EnvConfig(scenario="straight", max_steps=4)
+    vec = RemoteVectorEnv(servers, 2, config, seed=2, autoreset=False, lanes=[0, 0])
+    try:
+        vec.reset()
+        steps = 0
+        while vec.active.any() and steps < 10:
+            vec.step(np.zeros((2, 4)))
+            steps += 1
+        assert steps == 4
+        assert not vec.active.any()
+        # The same lane gives the same episode on both servers.
+        a, b = vec.results
+        assert a is not None and b is not None
+        assert a.info.intruder.position == b.info.intruder.position
+    finally:
+        vec.close()
+
+
+def test_vector_env_moves_envs_off_a_dead_server_and_back(tmp_path: Path) -> None:
+    with LocalSimServer() as survivor:
+        doomed = LocalSimServer(log_path=tmp_path / "doomed.log")
+        url = doomed.start()
+        config = EnvConfig(scenario="straight", max_steps=6, lost_limit=100_000)
+        vec = RemoteVectorEnv(
+            [survivor, url], 2, config, seed=4, retry=FAST_RETRY, probe_interval_s=0.1
+        )
+        try:
+            vec.reset()
+            vec.step(np.zeros((2, 4)))
+            doomed.kill()
+            _, _, _, _, infos = vec.step(np.zeros((2, 4)))
+            assert infos["lost"].tolist() == [False, True]
+            assert [s.server for s in vec.slots] == [0, 0]
+            assert [e.kind for e in vec.events] == ["server_down", "env_moved"]
+            for _ in range(3):  # both keep stepping on the survivor
+                _, _, _, _, infos = vec.step(np.zeros((2, 4)))
+                assert not infos["lost"].any()
+
+            reborn = LocalSimServer(port=doomed.port, log_path=tmp_path / "reborn.log")
+            reborn.start()
+            try:
+                deadline = time.monotonic() + 20
+                while vec.slots[1].server != 1 and time.monotonic() < deadline:
+                    vec.step(np.zeros((2, 4)))
+                    time.sleep(0.05)
+                kinds = [e.kind for e in vec.events]
+                assert "server_up" in kinds
+                assert vec.slots[1].server == 1, kinds  # home again after an episode end
+            finally:
+                reborn.stop()
+        finally:
+            vec.close()
+
+
+# ---- DDPG -----------------------------------------------------------------------------
+
+
+def _servo_return(agent: DDPG, rng: np.random.Generator, episodes: int = 20) -> float:
+    """A 1-D servo in the state layout: drive the box centre offset to zero with a[3]."""
+    total = 0.0
+    for _ in range(episodes):
+        x = rng.uniform(-0.4, 0.4)
+        for _ in range(20):
+            state = _servo_state(x)
+            a = agent.act(state[None])[0]
+            x = float(np.clip(x - 0.1 * a[3], -0.5, 0.5))
+            total += -abs(x)
+    return total / episodes
+
+
+def _servo_state(x: float) -> np.ndarray:
+    state = np.zeros((5, 8), dtype=np.float32)
+    state[:, 0], state[:, 2] = 0.5 + x - 0.02, 0.5 + x + 0.02
+    state[:, 1], state[:, 3] = 0.48, 0.52
+    return state
+
+
+def test_ddpg_learns_a_small_servo_task() -> None:
+    torch.set_num_threads(1)  # tiny nets: threads only add overhead (and contend with CI)
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+    cfg = DDPGConfig(hidden=[64, 64], batch_size=64, gamma=0.9, tau=0.01, reward_scale=1.0)
+    agent = DDPG(cfg, history=5)
+    before = _servo_return(agent, np.random.default_rng(1))
+    buffer = ReplayBuffer(20_000, (5, 8), 4)
+    noise = OUNoise(1, 4, rng, sigma=0.5)
+    x = rng.uniform(-0.4, 0.4)
+    for t in range(2000):
+        if t % 20 == 0:
+            x, _ = rng.uniform(-0.4, 0.4), noise.reset(0)
+        s = _servo_state(x)
+        a = np.clip(agent.act(s[None])[0] + noise.sample()[0], -1, 1)
+        x = float(np.clip(x - 0.1 * a[3], -0.5, 0.5))
+        buffer.add(s[None], a[None], np.array([-abs(x)]), _servo_state(x)[None], np.zeros(1))
+        if len(buffer) >= 256:
+            agent.update(buffer.sample(64, rng))
+    after = _servo_return(agent, np.random.default_rng(1))
+    # Doing nothing scores about -4 an episode, the best policy about -0.7.
+    assert after > before + 1.5, (before, after)
+    assert after > -1.5, after
+
+
+def test_ddpg_bootstraps_on_truncation_not_on_termination() -> None:
+    agent = DDPG(DDPGConfig(hidden=[8], reward_scale=1.0, gamma=0.5), history=5)
+    with torch.no_grad():
+        for p in agent.critic_target.parameters():
+            p.zero_()
+        agent.critic_target.head.bias.fill_(10.0)  # Q'(s', ·) = 10 everywhere
+    s = np.zeros((2, 5, 8), dtype=np.float32)
+    a = np.zeros((2, 4), dtype=np.float32)
+    r = np.array([1.0, 1.0], dtype=np.float32)
+    terminated = np.array([0.0, 1.0], dtype=np.float32)  # a truncation, then a termination
+    q = agent.value(s, a)
+    loss = agent.update((s, a, r, s, terminated))["critic_loss"]
+    # Targets: 1 + 0.5·10 where the episode was cut, 1 where it ended.
+    assert loss == pytest.approx(np.mean((q - np.array([6.0, 1.0])) ** 2), rel=1e-5)
+
+
+# ---- checkpoints and resume -----------------------------------------------------------
+
+
+def _flat(state: object) -> list[object]:
+    """Every leaf of a nested checkpoint, in order, for exact comparison."""
+    if isinstance(state, dict):
+        return [x for k in sorted(state, key=str) for x in [k, *_flat(state[k])]]
+    if isinstance(state, list | tuple):
+        return [x for v in state for x in _flat(v)]
+    if isinstance(state, torch.Tensor):
+        return [state.detach().cpu().numpy().tobytes()]
+    if isinstance(state, np.ndarray):
+        return [state.tobytes()]
+    return [state]
+
+
+def test_checkpoint_restores_the_whole_trainer_exactly(servers: list[str], tmp_path: Path) -> None:
+    config = _tiny_train_config(tmp_path / "run", servers, steps=120)
+    trainer = Trainer(config)
+    trainer.train()
+    saved = torch.load(tmp_path / "run" / CHECKPOINT_NAME, weights_only=False)
+    assert saved["steps"] == 120 and saved["agent"]["updates"] > 0
+    assert saved["buffer"]["size"] == 120
+
+    restored = Trainer(config)
+    restored.load_state_dict(saved)
+    again = restored.state_dict()
+    again["vec"] = saved["vec"]  # the vector env is rebuilt on train(); its state is loaded then
+    assert _flat(again) == _flat(saved)
+    # The restored generators continue the same streams.
+    assert restored.rng.random() == trainer.rng.random()
+
+
+def _train_cmd(out: Path, sims: list[str], steps: int, resume: bool = False) -> list[str]:
+    config = out.parent / f"{out.name}.json"
+    tiny = _tiny_train_config(out, sims, steps).model_dump(mode="json")
+    config.write_text(json.dumps(tiny))
+    cmd = [sys.executable, "-m", "chaser", "train", "--config", str(config)]
+    cmd += ["--sim", ",".join(sims), "--no-progress"]
+    return [*cmd, "--resume"] if resume else cmd
+
+
+def test_killed_training_resumes_to_the_planned_step_count(
+    servers: list[str], tmp_path: Path
+) -> None:
+    out = tmp_path / "run"
+    planned = 600
+    proc = subprocess.Popen(
+        _train_cmd(out, servers, planned), stdout=subprocess.PIPE, stderr=subprocess.STDOUT
+    )
+    ckpt = out / CHECKPOINT_NAME
+    deadline = time.monotonic() + 120
+    while not ckpt.exists() and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+    assert ckpt.exists(), proc.communicate()[0].decode()[-2000:]
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait(timeout=10)
+    at_kill = torch.load(ckpt, weights_only=False)
+    assert 0 < at_kill["steps"] < planned
+
+    done = subprocess.run(
+        _train_cmd(out, servers, planned, resume=True),
+        capture_output=True,
+        text=True,
+        timeout=180,
+        check=False,
+    )
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
+    final = torch.load(ckpt, weights_only=False)
+    assert final["steps"] == planned
+    assert final["buffer"]["size"] == planned  # nothing saved before the kill was lost
+    saved_part = at_kill["buffer"]["size"]
+    assert np.array_equal(final["buffer"]["states"][:saved_part], at_kill["buffer"]["states"])
+    assert json.loads((out / "summary.json").read_text())["steps"] == planned
+
+
+def test_training_survives_a_sim_server_dying(servers: list[str], tmp_path: Path) -> None:
+    doomed = LocalSimServer(log_path=tmp_path / "doomed.log")
+    url = doomed.start()
+    config = _tiny_train_config(tmp_path / "run", [servers[0], url], steps=400)
+    trainer = Trainer(config)
+    killer_armed = {"done": False}
+    original_learn = trainer._learn
+
+    def learn_and_kill(count: int) -> list[dict[str, float]]:
+        if trainer.steps >= 150 and not killer_armed["done"]:
+            killer_armed["done"] = True
+            doomed.kill()
+        return original_learn(count)
+
+    trainer._learn = learn_and_kill  # type: ignore[method-assign]
+    try:
+        summary = trainer.train()
+    finally:
+        doomed.stop()
+    assert killer_armed["done"]
+    assert summary["steps"] == 400
+    assert any(e.startswith("server_down") for e in summary["sim_events"])
+    events = [json.loads(line) for line in (tmp_path / "run" / "events.jsonl").open()]
+    assert {"server_down", "env_moved"} <= {e["kind"] for e in events}
+    assert len(trainer.buffer) == 400

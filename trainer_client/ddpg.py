@@ -1,0 +1,133 @@
+"""Deep Deterministic Policy Gradient (Lillicrap et al. 2016; paper §5.1, eq. 10–11).
+
+One update, in the paper's words and symbols:
+
+* critic, eq. (10): y = r + γ·(1 − terminated)·Q'(s', μ'(s')), and minimise
+  L = mean (y − Q(s, a))² over a minibatch drawn uniformly from the replay buffer;
+* actor, eq. (11): follow ∇θμ J ≈ mean ∇a Q(s, a)|a=μ(s) · ∇θμ μ(s), i.e. minimise
+  −mean Q(s, μ(s));
+* targets: θ' ← τθ + (1 − τ)θ' for both networks.
+
+The defaults are the paper's Table 1. Two additions, both documented knobs:
+``reward_scale`` (rewards reach −150 a step, so Q would reach −10⁴; the critic
+learns values ×0.01 and reports them back in reward units) and ``hidden`` sizes,
+which the paper does not give.
+"""
+
+from __future__ import annotations
+
+import copy
+from typing import Any
+
+import numpy as np
+import torch
+from pydantic import BaseModel, Field
+from torch import nn
+
+from trainer_client.networks import Actor, Critic
+
+
+class DDPGConfig(BaseModel):
+    """DDPG's hyper-parameters; defaults from the paper's Table 1 where it gives them."""
+
+    gamma: float = Field(0.99, gt=0, le=1, description="discount factor γ")
+    batch_size: int = Field(128, ge=1, description="minibatch size B")
+    actor_lr: float = Field(1e-3, gt=0, description="actor learning rate ηπ")
+    critic_lr: float = Field(1e-3, gt=0, description="critic learning rate ηQ")
+    buffer_size: int = Field(100_000, ge=1, description="replay buffer size N")
+    tau: float = Field(1e-3, gt=0, le=1, description="target update parameter τ")
+    hidden: list[int] = Field([256, 256], min_length=1, description="hidden layer sizes")
+    reward_scale: float = Field(0.01, gt=0, description="critic learns r × this")
+    ou_theta: float = Field(0.15, ge=0)
+    ou_sigma: float = Field(0.3, ge=0, description="OU σ at the start of training")
+    ou_sigma_final: float = Field(0.05, ge=0, description="σ after noise_decay_steps")
+    noise_decay_steps: int = Field(100_000, ge=1, description="env steps of the σ decay")
+    warmup_steps: int = Field(2_000, ge=0, description="env steps before the first update")
+    updates_per_step: float = Field(1.0, gt=0, description="updates per env transition")
+    grad_clip: float = Field(10.0, gt=0, description="max gradient norm of each network")
+
+
+class DDPG:
+    """Actor, critic, their targets and optimisers; ``act`` and ``update``."""
+
+    def __init__(self, config: DDPGConfig, history: int, device: str = "cpu") -> None:
+        self.config = config
+        self.device = torch.device(device)
+        self.actor = Actor(history, config.hidden).to(self.device)
+        self.critic = Critic(history, config.hidden).to(self.device)
+        self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
+        self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
+        fused = self.device.type in ("cpu", "cuda")
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), config.actor_lr, fused=fused)
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), config.critic_lr, fused=fused)
+        self.updates = 0
+
+    @torch.no_grad()
+    def act(self, states: np.ndarray) -> np.ndarray:
+        """μ(s) for a batch of states, as numpy, without noise."""
+        s = torch.as_tensor(states, dtype=torch.float32, device=self.device)
+        return self.actor(s).cpu().numpy()
+
+    @torch.no_grad()
+    def value(self, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        """Q(s, a) in reward units (the critic's scale undone)."""
+        s = torch.as_tensor(states, dtype=torch.float32, device=self.device)
+        a = torch.as_tensor(actions, dtype=torch.float32, device=self.device)
+        return self.critic(s, a).cpu().numpy() / self.config.reward_scale
+
+    def update(self, batch: tuple[np.ndarray, ...]) -> dict[str, float]:
+        """One gradient step of critic then actor, then the soft target update."""
+        cfg = self.config
+        s, a, r, s2, terminated = (
+            torch.as_tensor(x, dtype=torch.float32, device=self.device) for x in batch
+        )
+        with torch.no_grad():
+            y = cfg.reward_scale * r + cfg.gamma * (1.0 - terminated) * self.critic_target(
+                s2, self.actor_target(s2)
+            )
+        q = self.critic(s, a)
+        critic_loss = nn.functional.mse_loss(q, y)
+        self.critic_opt.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        nn.utils.clip_grad_norm_(self.critic.parameters(), cfg.grad_clip)
+        self.critic_opt.step()
+
+        actor_loss = -self.critic(s, self.actor(s)).mean()
+        self.actor_opt.zero_grad(set_to_none=True)
+        actor_loss.backward()
+        nn.utils.clip_grad_norm_(self.actor.parameters(), cfg.grad_clip)
+        self.actor_opt.step()
+
+        self._soft_update(self.actor_target, self.actor)
+        self._soft_update(self.critic_target, self.critic)
+        self.updates += 1
+        return {
+            "critic_loss": critic_loss.item() / cfg.reward_scale**2,
+            "actor_loss": actor_loss.item() / cfg.reward_scale,
+        }
+
+    @torch.no_grad()
+    def _soft_update(self, target: nn.Module, source: nn.Module) -> None:
+        tau = self.config.tau
+        for t, p in zip(target.parameters(), source.parameters(), strict=True):
+            t.lerp_(p, tau)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "actor": self.actor.state_dict(),
+            "critic": self.critic.state_dict(),
+            "actor_target": self.actor_target.state_dict(),
+            "critic_target": self.critic_target.state_dict(),
+            "actor_opt": self.actor_opt.state_dict(),
+            "critic_opt": self.critic_opt.state_dict(),
+            "updates": self.updates,
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.actor.load_state_dict(state["actor"])
+        self.critic.load_state_dict(state["critic"])
+        self.actor_target.load_state_dict(state["actor_target"])
+        self.critic_target.load_state_dict(state["critic_target"])
+        self.actor_opt.load_state_dict(state["actor_opt"])
+        self.critic_opt.load_state_dict(state["critic_opt"])
+        self.updates = int(state["updates"])
