@@ -16,8 +16,10 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install --quiet --disable-pip-version-check -e '.[test]'
 	touch $(STAMP)
 
+# The main job: evaluate the shipped policy and the PID on every scenario, write the
+# report. `make demo TRAIN=1` first trains a fresh policy for a few minutes.
 demo: venv
-	$(BIN)/chaser demo
+	$(BIN)/chaser demo $(if $(TRAIN),--train)
 
 lint: venv
 	$(BIN)/ruff check .

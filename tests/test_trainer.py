@@ -41,7 +41,13 @@ def servers() -> Iterator[list[str]]:
 
 
 def _tiny_train_config(out: Path, sims: list[str], steps: int, **fields: object) -> TrainConfig:
-    ddpg = DDPGConfig(hidden=[32, 32], batch_size=16, warmup_steps=32, buffer_size=5000)
+    ddpg = DDPGConfig(
+        hidden=[32, 32],
+        batch_size=16,
+        warmup_steps=32,
+        buffer_size=5000,
+        critic_warmup_updates=10,
+    )
     return TrainConfig(
         sims=sims,
         envs=2,
@@ -189,7 +195,15 @@ def test_ddpg_learns_a_small_servo_task() -> None:
     torch.set_num_threads(1)  # tiny nets: threads only add overhead (and contend with CI)
     torch.manual_seed(0)
     rng = np.random.default_rng(0)
-    cfg = DDPGConfig(hidden=[64, 64], batch_size=64, gamma=0.9, tau=0.01, reward_scale=1.0)
+    cfg = DDPGConfig(
+        hidden=[64, 64],
+        batch_size=64,
+        gamma=0.9,
+        tau=0.01,
+        reward_scale=1.0,
+        reward_offset=0.0,
+        base_controller="none",
+    )
     agent = DDPG(cfg, history=5)
     before = _servo_return(agent, np.random.default_rng(1))
     buffer = ReplayBuffer(20_000, (5, 8), 4)
@@ -211,7 +225,8 @@ def test_ddpg_learns_a_small_servo_task() -> None:
 
 
 def test_ddpg_bootstraps_on_truncation_not_on_termination() -> None:
-    agent = DDPG(DDPGConfig(hidden=[8], reward_scale=1.0, gamma=0.5), history=5)
+    config = DDPGConfig(hidden=[8], reward_scale=1.0, reward_offset=2.0, gamma=0.5)
+    agent = DDPG(config, history=5)
     with torch.no_grad():
         for p in agent.critic_target.parameters():
             p.zero_()
@@ -222,8 +237,8 @@ def test_ddpg_bootstraps_on_truncation_not_on_termination() -> None:
     terminated = np.array([0.0, 1.0], dtype=np.float32)  # a truncation, then a termination
     q = agent.value(s, a)
     loss = agent.update((s, a, r, s, terminated))["critic_loss"]
-    # Targets: 1 + 0.5·10 where the episode was cut, 1 where it ended.
-    assert loss == pytest.approx(np.mean((q - np.array([6.0, 1.0])) ** 2), rel=1e-5)
+    # Targets: (1 + 2) + 0.5·10 where the episode was cut, 1 + 2 where it ended.
+    assert loss == pytest.approx(np.mean((q - np.array([8.0, 3.0])) ** 2), rel=1e-5)
 
 
 # ---- checkpoints and resume -----------------------------------------------------------

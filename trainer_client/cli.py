@@ -8,20 +8,18 @@ import json
 from collections.abc import Iterator
 from pathlib import Path
 
-from shared_schemas.config import ScenarioName
-
 
 def add_commands(subparsers: argparse._SubParsersAction) -> None:
-    demo = subparsers.add_parser("demo", help="a short session against a local sim server")
-    demo.add_argument("--sim", help="use this sim server instead of starting one")
-    demo.add_argument("--steps", type=int, default=300)
-    demo.add_argument(
-        "--scenario",
-        default=ScenarioName.STRAIGHT.value,
-        choices=[s.value for s in ScenarioName if s is not ScenarioName.CUSTOM],
+    demo = subparsers.add_parser(
+        "demo", help="the main job: evaluate the shipped policy and the PID, write the report"
     )
-    demo.add_argument("--seed", type=int, default=7)
-    demo.add_argument("--out", default="runs/demo", help="where the frames go")
+    demo.add_argument("--sim", help="use these sim servers instead of starting them")
+    demo.add_argument("--servers", type=int, default=2, help="local sim servers to start")
+    demo.add_argument("--scenario", default="all", help="as for chaser eval (default all)")
+    demo.add_argument("--episodes", type=int, default=3, help="episodes per named scenario")
+    demo.add_argument("--train", action="store_true", help="first train a fresh policy")
+    demo.add_argument("--train-steps", type=int, default=30_000)
+    demo.add_argument("--out", default="runs/demo")
     demo.set_defaults(func=_demo)
 
     train = subparsers.add_parser("train", help="train a DDPG policy against sim servers")

@@ -1,73 +1,55 @@
-"""``chaser demo``: a short session against a local sim server, reported in plain words.
+"""``chaser demo`` (``make demo``): the project's main job on one machine, on loopback.
 
-Until the trainer lands this flies a simple visual-servo rule (turn toward the
-box, climb toward it, speed up while it is small) so a newcomer sees the whole
-loop work: create an env, reset, step over HTTP, save the chaser's view.
+Starts sim servers on free loopback ports, evaluates the shipped DDPG policy and
+the PID baseline on every scenario of the paper (the eight named ones, the mixed
+track and the endurance run), writes the report with its figures, and prints where
+it is. With ``--train`` (``make demo TRAIN=1``) it first trains a fresh policy for a
+few minutes against the same servers and evaluates that one instead.
 """
 
 from __future__ import annotations
 
 import argparse
-import statistics
+import contextlib
 from pathlib import Path
 
-from shared_schemas.config import EnvConfig, ScenarioName
-from shared_schemas.sim import Observation
 from trainer_client.local_server import LocalSimServer
-from trainer_client.sim_client import SimClient
-
-
-def servo_action(obs: Observation) -> list[float]:
-    """A proportional visual servo in the policy's [-1, 1]^4 action space."""
-    if not obs.visible:
-        return [0.0, 0.0, 0.0, 0.6]  # search: turn in place
-    ex = (obs.x_low + obs.x_high) / 2.0 - 0.5
-    ey = (obs.y_low + obs.y_high) / 2.0 - 0.5
-    width = obs.x_high - obs.x_low
-    forward = 1.0 if width < 0.06 else 0.5 if width < 0.12 else 0.1
-    return [forward, 0.0, max(-1.0, min(1.0, -3.0 * ey)), max(-1.0, min(1.0, -4.0 * ex))]
-
-
-def run_demo(url: str, steps: int, out: Path, scenario: ScenarioName, seed: int) -> None:
-    out.mkdir(parents=True, exist_ok=True)
-    with SimClient(url) as client:
-        info = client.info()
-        print(f"sim server {url}: {info.service} {info.version}, {len(info.scenarios)} scenarios")
-        created = client.create_env(EnvConfig(scenario=scenario, seed=seed))
-        env_id = created.env_id
-        cam = created.camera
-        print(f"created env {env_id}: camera {cam.width}x{cam.height}, fx={cam.fx:.1f} px")
-        reset = client.reset(env_id)
-        start = out / "frame_start.png"
-        start.write_bytes(client.render(env_id, boxes=True))
-        obs = reset.observation
-        total = 0.0
-        seen = 0
-        distances = []
-        done_step = steps
-        for i in range(steps):
-            result = client.step(env_id, servo_action(obs))
-            obs = result.observation
-            total += result.reward
-            seen += result.info.visible
-            distances.append(result.info.distance_m)
-            if result.terminated or result.truncated:
-                done_step = i + 1
-                break
-        end = out / "frame.png"
-        end.write_bytes(client.render(env_id, boxes=True))
-        client.delete_env(env_id)
-    print(f"scenario {reset.info.scenario.value}: {done_step} steps of {created.config.dt} s")
-    print(f"intruder in view {seen}/{done_step} steps, total reward {total:.1f}")
-    print(f"mean distance {statistics.fmean(distances):.1f} m, last {distances[-1]:.1f} m")
-    print(f"saved the chaser's view: {start} and {end}")
 
 
 def main(args: argparse.Namespace) -> int:
-    if args.sim:
-        run_demo(args.sim, args.steps, Path(args.out), ScenarioName(args.scenario), args.seed)
-        return 0
-    print("starting a sim server on loopback ...")
-    with LocalSimServer() as url:
-        run_demo(url, args.steps, Path(args.out), ScenarioName(args.scenario), args.seed)
+    from trainer_client.cli import print_summary
+    from trainer_client.evaluate import EvalConfig, evaluate
+    from trainer_client.policy import SHIPPED_POLICY
+    from trainer_client.training import TrainConfig, run
+
+    out = Path(args.out)
+    with contextlib.ExitStack() as stack:
+        if args.sim:
+            urls = [u.strip() for u in args.sim.split(",") if u.strip()]
+        else:
+            print(f"starting {args.servers} sim server(s) on loopback ...")
+            urls = [stack.enter_context(LocalSimServer()) for _ in range(args.servers)]
+        print("sim servers: " + ", ".join(urls))
+        policy, train_run = "shipped", SHIPPED_POLICY.parent / "shipped_run"
+        if args.train:
+            train_run = out / "train"
+            print(f"training a fresh policy for {args.train_steps} steps into {train_run} ...")
+            config = TrainConfig(sims=urls, steps=args.train_steps, out=train_run)
+            run(config)
+            policy = str(train_run)
+        scenarios = [s.strip() for s in args.scenario.split(",") if s.strip()]
+        print(f"evaluating {policy} and the PID on {', '.join(scenarios)} ...")
+        metrics = evaluate(
+            EvalConfig(
+                policy=policy,
+                compare="pid",
+                sims=urls,
+                scenarios=scenarios,
+                episodes=args.episodes,
+                out=out / "eval",
+                train_run=train_run if train_run.exists() else None,
+            )
+        )
+    print_summary({n: e["scenarios"] for n, e in metrics["controllers"].items()})
+    print(f"report: {metrics['report']} (and report.html beside it)")
     return 0

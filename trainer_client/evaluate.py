@@ -250,6 +250,7 @@ def run_scenario(
                     seed_i = episode_seed(seed, lanes[i], 0)
                     trace = recorders[i].trace(scenario.name, seed_i, c.name, planned)
                     trace.terminated = bool(terminated[i])
+                    trace.value_offset = getattr(c, "value_offset", 0.0)
                     if truncated[i] and not terminated[i]:
                         trace.tail_value = _tail_value(c, infos["final_obs"][i])
                     if i % k == 0:
@@ -267,9 +268,8 @@ def run_scenario(
 def _tail_value(controller: Controller, final_state: np.ndarray) -> float:
     """Q(s_T, μ(s_T)) for a learned controller; NaN for one without a critic."""
     if not isinstance(controller, ActorController):
-        return float("nan")  # and never call act() here: it would advance a PID's state
-    states = final_state[None]
-    value = controller.value(states, controller.act(states))
+        return float("nan")
+    value = controller.bootstrap_value(final_state[None])
     return float(value[0]) if value is not None else float("nan")
 
 

@@ -12,7 +12,8 @@ on hand-made traces. Definitions:
 * mean chase distance and mean trajectory error (the chaser's distance to the path
   the intruder has flown so far), in metres, over the steps flown;
 * value error: mean |G_t − Q(s_t, a_t)|, G_t the discounted return-to-go (bootstrapped
-  with the last Q when the episode was cut by its step limit).
+  with the critic's value of the next state when the episode was cut by its step
+  limit), in the reward the critic learned (the paper's plus the training offset).
 """
 
 from __future__ import annotations
@@ -67,6 +68,8 @@ class EpisodeTrace:
     terminated: bool = False
     tail_value: float = float("nan")
     """Q(s_T, μ(s_T)) of the state after the last step: a truncated return's bootstrap."""
+    value_offset: float = 0.0
+    """The critic values ``reward + value_offset`` (the offset it was trained with)."""
     frames: dict[int, str] = field(default_factory=dict)
 
     @property
@@ -81,6 +84,7 @@ class EpisodeTrace:
             "planned_steps": self.planned_steps,
             "terminated": self.terminated,
             "tail_value": self.tail_value,
+            "value_offset": self.value_offset,
             "frames": {str(k): v for k, v in self.frames.items()},
         }
         arrays = {name: getattr(self, name) for name in TRACE_ARRAYS}
@@ -180,7 +184,8 @@ def value_error(trace: EpisodeTrace, gamma: float) -> float | None:
         tail = 0.0
     else:  # without the next state's value, the last one is the nearest estimate
         tail = trace.tail_value if np.isfinite(trace.tail_value) else float(values[-1])
-    return float(np.mean(np.abs(discounted_returns(trace.reward, gamma, tail) - values)))
+    rewards = np.asarray(trace.reward, dtype=np.float64) + trace.value_offset
+    return float(np.mean(np.abs(discounted_returns(rewards, gamma, tail) - values)))
 
 
 def episode_metrics(trace: EpisodeTrace, gamma: float = 0.99) -> EpisodeMetrics:

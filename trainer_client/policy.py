@@ -17,6 +17,7 @@ import torch
 
 from trainer_client import checkpoint
 from trainer_client.networks import Actor, Critic
+from trainer_client.pid import PIDConfig, PIDController
 
 POLICY_FORMAT = "chaser-policy/1"
 SHIPPED_POLICY = Path(__file__).parent / "policies" / "shipped.pt"
@@ -38,7 +39,11 @@ class Controller(Protocol):
 
 
 class ActorController:
-    """The trained actor μ(s), deterministic (no exploration noise)."""
+    """The trained actor μ(s), deterministic (no exploration noise).
+
+    With a ``base`` controller (the PID a residual policy was trained on) the command
+    is clip(base(s) + μ(s)), exactly as in training.
+    """
 
     def __init__(
         self,
@@ -46,28 +51,48 @@ class ActorController:
         meta: dict[str, Any],
         critic: Critic | None = None,
         reward_scale: float = 1.0,
+        base: PIDController | None = None,
         name: str = "ddpg",
     ) -> None:
         self.actor = actor.eval()
+        self.base = base
+        self._last_base: np.ndarray | None = None
         self.critic = critic.eval() if critic is not None else None
         self.reward_scale = reward_scale
+        self.value_offset = 0.0  # the critic values reward + this (the training offset)
         self.meta = meta
         self.name = name
 
     def reset(self, env: int) -> None:
-        """The actor is memoryless beyond the stacked state."""
+        """The actor is memoryless beyond the stacked state; a base PID is not."""
+        if self.base is not None:
+            self.base.reset(env)
 
     @torch.no_grad()
     def act(self, states: np.ndarray) -> np.ndarray:
         s = torch.as_tensor(np.asarray(states, dtype=np.float32))
-        return self.actor(s).numpy().astype(np.float64)
+        residual = self.actor(s).numpy().astype(np.float64)
+        if self.base is None:
+            return residual
+        self._last_base = self.base.act(states)
+        return np.clip(self._last_base + residual, -1.0, 1.0)
+
+    @torch.no_grad()
+    def bootstrap_value(self, states: np.ndarray) -> np.ndarray | None:
+        """Q(s, μ(s)) without flying: the base controller's memory is left alone."""
+        if self.critic is None:
+            return None
+        s = torch.as_tensor(np.asarray(states, dtype=np.float32))
+        return self.critic(s, self.actor(s)).numpy().astype(np.float64) / self.reward_scale
 
     @torch.no_grad()
     def value(self, states: np.ndarray, actions: np.ndarray) -> np.ndarray | None:
         if self.critic is None:
             return None
+        # The critic values the residual: what was flown minus the base's share of it.
+        share = actions - self._last_base if self._last_base is not None else actions
         s = torch.as_tensor(np.asarray(states, dtype=np.float32))
-        a = torch.as_tensor(np.asarray(actions, dtype=np.float32))
+        a = torch.as_tensor(np.asarray(share, dtype=np.float32))
         return self.critic(s, a).numpy().astype(np.float64) / self.reward_scale
 
 
@@ -95,4 +120,10 @@ def load_policy(spec: str) -> ActorController:
     if "critic" in data:
         critic = Critic(history, hidden)
         critic.load_state_dict(data["critic"])
-    return ActorController(actor, data, critic, float(data.get("reward_scale", 1.0)))
+    base = None
+    if data.get("base") == "pid":
+        base = PIDController(PIDConfig.model_validate(data["pid"]))
+    scale = float(data.get("reward_scale", 1.0))
+    controller = ActorController(actor, data, critic, scale, base)
+    controller.value_offset = float(data.get("reward_offset", 0.0))
+    return controller

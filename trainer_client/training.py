@@ -34,6 +34,7 @@ from shared_schemas.version import PACKAGE_VERSION
 from trainer_client import checkpoint
 from trainer_client.ddpg import DDPG, DDPGConfig
 from trainer_client.noise import OUNoise
+from trainer_client.pid import PIDController
 from trainer_client.policy import POLICY_FORMAT
 from trainer_client.replay import ReplayBuffer
 from trainer_client.run_log import RunLog
@@ -83,14 +84,15 @@ class EpisodeTally:
     rewards: list[float] = field(default_factory=list)
     values: list[float] = field(default_factory=list)
 
-    def add(self, result: StepResult, value: float) -> None:
+    def add(self, result: StepResult, value: float, offset: float) -> None:
+        """``value`` is the critic's Q, which values ``reward + offset``."""
         self.reward += result.reward
         self.track += result.reward_terms.track
         self.align += result.reward_terms.align
         self.penalty += result.reward_terms.penalty
         self.length += 1
         self.visible += result.info.visible
-        self.rewards.append(result.reward)
+        self.rewards.append(result.reward + offset)
         self.values.append(value)
 
     def value_error(self, gamma: float, tail_value: float) -> float:
@@ -126,6 +128,7 @@ class Trainer:
             theta=config.ddpg.ou_theta,
             sigma=config.ddpg.ou_sigma,
         )
+        self.base = PIDController() if config.ddpg.base_controller == "pid" else None
         self.steps = 0
         self.episodes = 0
         self.update_credit = 0.0
@@ -179,6 +182,9 @@ class Trainer:
             "history": self.config.env.history,
             "hidden": self.config.ddpg.hidden,
             "reward_scale": self.config.ddpg.reward_scale,
+            "reward_offset": self.config.ddpg.reward_offset,
+            "base": self.config.ddpg.base_controller,
+            "pid": self.base.config.model_dump() if self.base is not None else None,
             "env": self.config.env.model_dump(mode="json"),
             "trained": {
                 "steps": self.steps,
@@ -198,16 +204,38 @@ class Trainer:
         return cfg.ou_sigma + frac * (cfg.ou_sigma_final - cfg.ou_sigma)
 
     def _updates_due(self, transitions: int) -> int:
-        if len(self.buffer) < max(self.config.ddpg.batch_size, self.config.ddpg.warmup_steps):
+        cfg = self.config.ddpg
+        if len(self.buffer) < max(cfg.batch_size, cfg.warmup_steps):
             return 0
         self.update_credit += transitions * self.config.ddpg.updates_per_step
         due = int(self.update_credit)
         self.update_credit -= due
         return due
 
+    def _act(self, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The command flown and the actor's share of it (what the buffer stores).
+
+        Flown: clip(base(s) + μ(s) + OU noise); stored: flown − base(s), the residual
+        actually applied after the clip (the whole action when there is no base).
+        """
+        base = self.base.act(states) if self.base is not None else np.zeros((len(states), 4))
+        flown = np.clip(base + self.agent.act(states) + self.noise.sample(), -1.0, 1.0)
+        return flown, flown - base
+
     def _learn(self, count: int) -> list[dict[str, float]]:
         batch = self.config.ddpg.batch_size
-        return [self.agent.update(self.buffer.sample(batch, self.rng)) for _ in range(count)]
+        warmup = self.config.ddpg.critic_warmup_updates
+        return [
+            self.agent.update(
+                self.buffer.sample(batch, self.rng), actor=self.agent.updates >= warmup
+            )
+            for _ in range(count)
+        ]
+
+    def _new_episode(self, env: int) -> None:
+        self.noise.reset(env)
+        if self.base is not None:
+            self.base.reset(env)
 
     def train(self) -> dict[str, Any]:
         """Run until ``config.steps`` transitions; returns a summary of the run."""
@@ -224,7 +252,7 @@ class Trainer:
         tallies = [EpisodeTally() for _ in range(cfg.envs)]
         states, _ = vec.reset()
         for i in range(cfg.envs):
-            self.noise.reset(i)
+            self._new_episode(i)
         events_seen = 0
         losses: list[dict[str, float]] = []
         window_start, window_steps, window_updates = time.monotonic(), 0, 0
@@ -235,15 +263,18 @@ class Trainer:
         try:
             while self.steps < cfg.steps:
                 self.noise.sigma = self.noise_sigma()
-                actions = np.clip(self.agent.act(states) + self.noise.sample(), -1.0, 1.0)
+                flown, actions = self._act(states)
                 values = self.agent.value(states, actions)
-                pending = pool.submit(vec.step, actions)
+                pending = pool.submit(vec.step, flown)
                 due = self._updates_due(cfg.envs)
                 losses += self._learn(due)
                 window_updates += due
                 next_states, rewards, terminated, truncated, infos = pending.result()
                 final, lost = infos["final_obs"], infos["lost"]
                 keep = ~lost
+                # The last step may carry more transitions than the plan has room for.
+                room = cfg.steps - self.steps
+                keep &= np.cumsum(keep) <= room
                 self.buffer.add(
                     states[keep], actions[keep], rewards[keep], final[keep], terminated[keep]
                 )
@@ -253,12 +284,12 @@ class Trainer:
                 tails = self.agent.value(final, self.agent.act(final))
                 for i in range(cfg.envs):
                     result = vec.results[i]
-                    if lost[i]:
+                    if not keep[i]:
                         tallies[i] = EpisodeTally()
-                        self.noise.reset(i)
+                        self._new_episode(i)
                         continue
                     assert isinstance(result, StepResult)
-                    tallies[i].add(result, float(values[i]))
+                    tallies[i].add(result, float(values[i]), cfg.ddpg.reward_offset)
                     if done[i]:
                         self.episodes += 1
                         tail = 0.0 if terminated[i] else float(tails[i])
@@ -266,7 +297,7 @@ class Trainer:
                         run_log.row("episode", row)
                         returns.append(row["return"])
                         tallies[i] = EpisodeTally()
-                        self.noise.reset(i)
+                        self._new_episode(i)
                 states = next_states
                 for event in vec.events[events_seen:]:
                     run_log.event(
@@ -339,7 +370,8 @@ class Trainer:
         self, losses: list[dict[str, float]], steps_per_s: float, updates_per_s: float
     ) -> dict[str, Any]:
         def mean(key: str) -> float:
-            return float(np.mean([x[key] for x in losses])) if losses else float("nan")
+            values = [x[key] for x in losses if key in x]
+            return float(np.mean(values)) if values else float("nan")
 
         return {
             "step": self.steps,
