@@ -21,13 +21,13 @@ from gymnasium.utils.env_checker import check_env
 
 from shared_schemas.config import EnvConfig
 from trainer_client.ddpg import DDPG, DDPGConfig
-from trainer_client.local_server import LocalSimServer
+from trainer_client.local_server import LocalSimServer, free_port
 from trainer_client.noise import OUNoise
 from trainer_client.remote_env import RemoteChaseEnv
 from trainer_client.replay import ReplayBuffer
 from trainer_client.sim_client import RetryPolicy
 from trainer_client.training import CHECKPOINT_NAME, TrainConfig, Trainer
-from trainer_client.vector_env import RemoteVectorEnv
+from trainer_client.vector_env import AllSimsUnavailable, RemoteVectorEnv
 
 FAST_RETRY = RetryPolicy(attempts=2, backoff_s=0.05, max_backoff_s=0.1)
 # An episode that does not end by itself during a test.
@@ -342,3 +342,17 @@ def test_training_survives_a_sim_server_dying(servers: list[str], tmp_path: Path
     events = [json.loads(line) for line in (tmp_path / "run" / "events.jsonl").open()]
     assert {"server_down", "env_moved"} <= {e["kind"] for e in events}
     assert len(trainer.buffer) == 400
+
+
+def test_vector_env_starts_without_a_dead_server_and_refuses_when_none_answers(
+    servers: list[str],
+) -> None:
+    dead = f"http://127.0.0.1:{free_port()}"
+    vec = RemoteVectorEnv([dead, servers[0]], 2, LONG, retry=FAST_RETRY)
+    try:
+        assert [s.server for s in vec.slots] == [1, 1]
+        assert vec.events[0].kind == "server_down" and vec.events[0].url == dead
+    finally:
+        vec.close()
+    with pytest.raises(AllSimsUnavailable, match="start-up"):
+        RemoteVectorEnv([dead], 1, LONG, retry=FAST_RETRY)

@@ -29,7 +29,12 @@ The defaults are the paper's Table 1. The additions are documented knobs:
   4–6 % of steps after 30 k transitions; a PID-cloned actor 9–12 %). The critic
   values the residual actually applied. ``"none"`` is the paper's plain DDPG;
 * ``critic_warmup_updates``: the first updates train the critic only, so the actor
-  does not follow the gradient of a critic that has not learned anything yet.
+  does not follow the gradient of a critic that has not learned anything yet;
+* ``residual_penalty``: with a base controller the actor minimises
+  −Q(s, μ(s)) / mean|Q| + λ·mean ‖μ(s)‖², the form of TD3+BC (Fujimoto & Gu 2021)
+  with the PID as the behaviour to stay near: the residual grows only where the
+  critic is sure it pays. The Q term is normalised so λ does not depend on the
+  reward's scale. Without a base the loss is the paper's −mean Q(s, μ(s)).
 """
 
 from __future__ import annotations
@@ -50,7 +55,12 @@ class DDPGConfig(BaseModel):
 
     gamma: float = Field(0.99, gt=0, le=1, description="discount factor γ")
     batch_size: int = Field(128, ge=1, description="minibatch size B")
-    actor_lr: float = Field(1e-3, gt=0, description="actor learning rate ηπ")
+    actor_lr: float = Field(
+        1e-4,
+        gt=0,
+        description="actor learning rate ηπ; Table 1 has 1e-3, which pulled the residual "
+        "off the PID within 6 k updates here (tracked 99.9 % → 10.5 % on 'straight')",
+    )
     critic_lr: float = Field(1e-3, gt=0, description="critic learning rate ηQ")
     buffer_size: int = Field(100_000, ge=1, description="replay buffer size N")
     tau: float = Field(1e-3, gt=0, le=1, description="target update parameter τ")
@@ -69,7 +79,10 @@ class DDPGConfig(BaseModel):
     updates_per_step: float = Field(1.0, gt=0, description="updates per env transition")
     reward_offset: float = Field(100.0, description="added to each step's reward to learn")
     base_controller: Literal["none", "pid"] = Field("pid", description="μ(s) is added to it")
-    critic_warmup_updates: int = Field(2_000, ge=0, description="first updates: critic only")
+    critic_warmup_updates: int = Field(10_000, ge=0, description="first updates: critic only")
+    residual_penalty: float = Field(
+        0.4, ge=0, description="weight of mean ‖μ(s)‖² in the actor loss (with a base)"
+    )
     grad_clip: float = Field(10.0, gt=0, description="max gradient norm of each network")
 
 
@@ -123,7 +136,13 @@ class DDPG:
             self.updates += 1
             return {"critic_loss": critic_loss.item() / cfg.reward_scale**2}
 
-        actor_loss = -self.critic(s, self.actor(s)).mean()
+        mu = self.actor(s)
+        q = self.critic(s, mu)
+        if cfg.base_controller == "none":
+            actor_loss = -q.mean()
+        else:
+            actor_loss = -q.mean() / q.abs().mean().detach().clamp_min(1e-6)
+            actor_loss = actor_loss + cfg.residual_penalty * mu.pow(2).sum(dim=1).mean()
         self.actor_opt.zero_grad(set_to_none=True)
         actor_loss.backward()
         nn.utils.clip_grad_norm_(self.actor.parameters(), cfg.grad_clip)
@@ -134,7 +153,7 @@ class DDPG:
         self.updates += 1
         return {
             "critic_loss": critic_loss.item() / cfg.reward_scale**2,
-            "actor_loss": actor_loss.item() / cfg.reward_scale,
+            "actor_loss": actor_loss.item(),
         }
 
     @torch.no_grad()

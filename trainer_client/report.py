@@ -30,12 +30,12 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from shared_schemas.config import TRAINING_SCENARIOS
+from trainer_client.evaluate import FRAME_SCENARIO
 from trainer_client.metrics import EpisodeTrace, mixed_segments
 
 TITLE = "Chaser evaluation report"
 LONG_TRACKS = ("mixed", "endurance")
 """One-episode tracks whose total reward is not comparable with a 1500-step episode's."""
-FRAME_SCENARIO = "zigzag"  # paper Fig. 6 shows a zig-zag episode
 PREFERRED_CONTROLLER = "ddpg"
 CONTROLLER_COLOURS = {"ddpg": "tab:blue", "pid": "tab:orange"}
 OTHER_COLOURS = ("tab:green", "tab:red", "tab:purple", "tab:brown")

@@ -169,9 +169,12 @@ class Trainer:
         self._vec_state = state.get("vec")
 
     def save(self) -> None:
+        """The checkpoint, the current policy, and a snapshot of it for learning curves."""
         out = self.config.out
         checkpoint.save_atomic(self.state_dict(), out / CHECKPOINT_NAME)
-        checkpoint.save_atomic(self.policy_file(), out / POLICY_NAME)
+        policy = self.policy_file()
+        checkpoint.save_atomic(policy, out / POLICY_NAME)
+        checkpoint.save_atomic(policy, out / "snapshots" / f"policy_{self.steps:07d}.pt")
 
     def policy_file(self) -> dict[str, Any]:
         """Actor (and critic, for value errors), with what ``chaser eval --policy`` needs."""

@@ -134,9 +134,23 @@ class RemoteVectorEnv(gym.vector.VectorEnv[np.ndarray, np.ndarray, np.ndarray]):
     # ---- placement ------------------------------------------------------------------
 
     def _create_all(self) -> EnvCreated:
+        """An env per slot, on its home server or, if that is down, on the least loaded.
+
+        At start-up no waiting: if no server answers at all, the URLs are likely wrong.
+        """
         first: EnvCreated | None = None
         for slot in self.slots:
-            created = self._place(slot, slot.home)
+            while True:
+                alive = self._alive()
+                if not alive:
+                    urls = ", ".join(s.url for s in self.servers)
+                    raise AllSimsUnavailable(f"no sim server answered at start-up: {urls}")
+                target = slot.home if self.servers[slot.home].alive else self._least_loaded()
+                try:
+                    created = self._place(slot, target)
+                    break
+                except SimUnavailable as exc:
+                    self._mark_down(target, exc.reason)
             first = first or created
         assert first is not None
         return first

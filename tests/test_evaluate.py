@@ -1,0 +1,116 @@
+"""``chaser eval`` end to end against a real sim server: the shipped policy and the PID
+fly the same seeded episodes, metrics.json and the report are written, custom
+trajectories load from JSON, and bad requests get clear errors.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from trainer_client.evaluate import EvalConfig, EvalError, resolve_scenarios
+from trainer_client.local_server import LocalSimServer
+from trainer_client.policy import SHIPPED_POLICY, PolicyError, load_policy
+
+# The shipped policy must track at least this well where the PID does (short check;
+# the README's results table has the full evaluation).
+SHIPPED_MIN_ACCURACY = 0.9
+
+
+@pytest.fixture(scope="module")
+def sim() -> Iterator[str]:
+    with LocalSimServer() as url:
+        yield url
+
+
+def _eval(sim: str, out: Path, *args: str) -> subprocess.CompletedProcess[str]:
+    cmd = [sys.executable, "-m", "chaser", "eval", "--sim", sim, "--out", str(out), *args]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=600, check=False)
+
+
+def test_shipped_policy_and_pid_fly_the_same_episodes(sim: str, tmp_path: Path) -> None:
+    out = tmp_path / "eval"
+    done = _eval(
+        sim,
+        out,
+        "--policy",
+        "shipped",
+        "--compare",
+        "pid",
+        "--scenario",
+        "straight,high_speed",
+        "--episodes",
+        "1",
+        "--json",
+    )
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
+    printed = json.loads(done.stdout)
+    assert set(printed) == {"ddpg", "pid"}
+    for scenario in ("straight", "high_speed"):
+        assert printed["ddpg"][scenario]["tracking_accuracy"] >= SHIPPED_MIN_ACCURACY
+    metrics = json.loads((out / "metrics.json").read_text())
+    ddpg, pid = (
+        metrics["controllers"]["ddpg"]["episodes"],
+        metrics["controllers"]["pid"]["episodes"],
+    )
+    assert [e["seed"] for e in ddpg] == [e["seed"] for e in pid]  # the same intruders
+    assert ddpg[0]["value_error"] is not None and pid[0]["value_error"] is None
+    report = (out / "report.md").read_text()
+    assert "straight" in report and (out / "report.html").exists()
+    assert (out / "plots" / "fig9_scenario_reward.png").stat().st_size > 1000
+    assert len(list((out / "traces").glob("*.npz"))) == 4
+
+
+def test_custom_trajectory_from_json(sim: str, tmp_path: Path) -> None:
+    path = tmp_path / "square.json"
+    waypoints = [
+        {"t": 0, "x": 30, "y": 0, "z": 10},
+        {"t": 10, "x": 80, "y": 0, "z": 10},
+        {"t": 20, "x": 80, "y": 50, "z": 12},
+    ]
+    path.write_text(json.dumps({"waypoints": waypoints}))
+    out = tmp_path / "eval"
+    done = _eval(sim, out, "--policy", "pid", "--scenario", f"custom:{path}", "--episodes", "1")
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
+    metrics = json.loads((out / "metrics.json").read_text())
+    episode = metrics["controllers"]["pid"]["episodes"][0]
+    assert episode["scenario"] == "custom:square"
+    assert episode["planned_steps"] == 200  # 20 s of waypoints at dt = 0.1 s
+    assert episode["steps"] <= 200
+
+
+def test_bad_scenario_and_missing_detector_are_clear_errors(sim: str, tmp_path: Path) -> None:
+    done = _eval(sim, tmp_path / "a", "--policy", "pid", "--scenario", "loop_the_loop")
+    assert done.returncode == 2 and "loop_the_loop" in done.stdout
+    with pytest.raises(EvalError, match="detector"):
+        resolve_scenarios(EvalConfig(sims=[sim], obs="detector", scenarios=["straight"]))
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"waypoints": [{"t": 0, "x": 0}]}')
+    with pytest.raises(EvalError, match="custom trajectory"):
+        resolve_scenarios(EvalConfig(sims=[sim], scenarios=[f"custom:{bad}"]))
+
+
+def test_scenario_specs_expand_to_the_paper_evaluation(sim: str) -> None:
+    scenarios = resolve_scenarios(EvalConfig(sims=[sim], scenarios=["all"], episodes=2))
+    names = [s.name for s in scenarios]
+    assert names[-2:] == ["mixed", "endurance"] and len(names) == 10
+    mixed, endurance = scenarios[-2], scenarios[-1]
+    assert (mixed.env.max_steps, mixed.episodes) == (17_500, 1)
+    assert (endurance.env.max_steps, endurance.env.scenario.value) == (30_000, "varying_speed")
+    assert all(s.episodes == 2 and s.env.max_steps == 1500 for s in scenarios[:-2])
+
+
+def test_policy_files_are_checked(tmp_path: Path) -> None:
+    assert SHIPPED_POLICY.exists(), "the shipped policy is committed with the code"
+    assert load_policy("shipped").base is not None  # a residual on the PID
+    with pytest.raises(PolicyError, match="no policy file"):
+        load_policy(str(tmp_path / "missing.pt"))
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"not a torch file")
+    with pytest.raises(PolicyError):
+        load_policy(str(junk))
