@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: venv demo test lint unit bench clean
+.PHONY: venv demo test lint unit bench policy clean
 
 venv: $(STAMP)
 
@@ -33,6 +33,13 @@ test: lint unit
 
 bench: venv
 	$(BIN)/python bench/sim_throughput.py
+	$(BIN)/python bench/trainer_throughput.py
+
+# Train the shipped policy from scratch (about 25 min on 2 cores) and ship it.
+POLICY_CMD := chaser train --config trainer_client/policies/recipe.json --steps 200000 --seed 1 --out runs/shipped --no-progress
+policy: venv
+	$(BIN)/$(POLICY_CMD)
+	$(BIN)/python -m trainer_client.ship runs/shipped --command "$(POLICY_CMD)"
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache

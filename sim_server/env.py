@@ -176,7 +176,11 @@ class ChaseEnv(gym.Env[np.ndarray, np.ndarray]):
     # ---- episode set-up -------------------------------------------------------------
 
     def _spawn(
-        self, rng: np.random.Generator, scenario: ScenarioName, waypoints: list[Waypoint] | None
+        self,
+        rng: np.random.Generator,
+        scenario: ScenarioName,
+        waypoints: list[Waypoint] | None,
+        speed: float | None = None,
     ) -> tuple[Vec3, float, IntruderPath]:
         """Chaser pose and the intruder's path, the intruder in view at t = 0."""
         s = self.config.spawn
@@ -198,7 +202,7 @@ class ChaseEnv(gym.Env[np.ndarray, np.ndarray]):
             altitude + distance * math.sin(elevation),
         )
         heading = yaw + math.radians(float(rng.uniform(-30.0, 30.0)))
-        path = build_path(scenario, self.config, origin, heading, rng, waypoints)
+        path = build_path(scenario, self.config, origin, heading, rng, waypoints, speed)
         return (0.0, 0.0, altitude), yaw, path
 
     def reset(
@@ -221,10 +225,15 @@ class ChaseEnv(gym.Env[np.ndarray, np.ndarray]):
         super().reset(seed=seed)
         self._seeded = True
         rng = self.np_random
+        speed = None
         if scenario is ScenarioName.ANY:
+            # Paper §5.1: a random behaviour per episode, at a speed that "varies from
+            # episode to episode, ranging between 5 m/s and 10 m/s".
             scenario = TRAINING_SCENARIOS[int(rng.integers(len(TRAINING_SCENARIOS)))]
+            lo, hi = self.config.intruder_min_speed_mps, self.config.intruder_max_speed_mps
+            speed = float(rng.uniform(lo, hi))
         self.scenario = scenario
-        chaser_pos, chaser_yaw, self.path = self._spawn(rng, scenario, waypoints)
+        chaser_pos, chaser_yaw, self.path = self._spawn(rng, scenario, waypoints, speed)
         start: Reference = self.path.start_reference()
         buildings: list[Building] = self.path.buildings() + random_buildings(
             rng, self.config.buildings, chaser_pos[:2], [chaser_pos, start.position]

@@ -433,8 +433,13 @@ def build_path(
     heading: float,
     rng: np.random.Generator,
     waypoints: list[Waypoint] | None,
+    speed: float | None = None,
 ) -> IntruderPath:
-    """The path for an episode of ``name`` (already resolved from ``any``)."""
+    """The path for an episode of ``name`` (already resolved from ``any``).
+
+    ``speed`` overrides the scenario's own (``any`` draws one per episode); the
+    behaviours defined by a speed range (random, varying speed) keep their range.
+    """
     speed_range = (config.intruder_min_speed_mps, config.intruder_max_speed_mps)
     if name is ScenarioName.CUSTOM:
         if waypoints is None:
@@ -442,4 +447,4 @@ def build_path(
         return WaypointPath(waypoints, rng)
     if name is ScenarioName.MIXED:
         return MixedPath(origin, heading, rng, config.dt, speed_range)
-    return make_path(name, origin, heading, rng, None, speed_range)
+    return make_path(name, origin, heading, rng, speed, speed_range)

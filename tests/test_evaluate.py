@@ -11,10 +11,18 @@ import sys
 from collections.abc import Iterator
 from pathlib import Path
 
+import numpy as np
 import pytest
 
-from trainer_client.evaluate import EvalConfig, EvalError, resolve_scenarios
+from trainer_client.evaluate import (
+    EVAL_SEED,
+    EvalConfig,
+    EvalError,
+    resolve_scenarios,
+    run_scenario,
+)
 from trainer_client.local_server import LocalSimServer
+from trainer_client.pid import PIDController
 from trainer_client.policy import SHIPPED_POLICY, PolicyError, load_policy
 
 # The shipped policy must track at least this well where the PID does (short check;
@@ -114,3 +122,27 @@ def test_policy_files_are_checked(tmp_path: Path) -> None:
     junk.write_bytes(b"not a torch file")
     with pytest.raises(PolicyError):
         load_policy(str(junk))
+
+
+def test_evaluation_fails_loudly_when_a_sim_server_dies(sim: str) -> None:
+    doomed = LocalSimServer()
+    url = doomed.start()
+
+    class KillsItsServer(PIDController):
+        """The PID, except that on its 5th step the first sim server dies."""
+
+        calls = 0
+
+        def act(self, states: np.ndarray) -> np.ndarray:
+            self.calls += 1
+            if self.calls == 5:
+                doomed.kill()
+            return super().act(states)
+
+    try:
+        config = EvalConfig(sims=[url, sim], scenarios=["straight"], episodes=2)
+        scenario = resolve_scenarios(config)[0]
+        with pytest.raises(EvalError, match="sim server failed during straight"):
+            run_scenario([url, sim], scenario, 0, [KillsItsServer()], EVAL_SEED)
+    finally:
+        doomed.stop()

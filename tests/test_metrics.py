@@ -215,3 +215,20 @@ def test_trace_save_load_round_trip(tmp_path: Path) -> None:
         np.testing.assert_array_equal(getattr(back, name), getattr(trace, name))
     assert back.visible.dtype == np.bool_
     assert episode_metrics(back) == episode_metrics(trace)
+
+
+def test_detection_rate_scores_observed_boxes_against_true_boxes() -> None:
+    from trainer_client.metrics import box_iou, detection_rate
+
+    a = np.array([[0.0, 0.0, 1.0, 1.0], [0.0, 0.0, 1.0, 1.0]])
+    b = np.array([[0.0, 0.0, 1.0, 1.0], [0.5, 0.0, 1.5, 1.0]])
+    assert box_iou(a, b).tolist() == pytest.approx([1.0, 1 / 3])
+    trace = make_trace([True, True, True, False])
+    trace.box = np.array([[0.1, 0.1, 0.3, 0.3]] * 4)
+    # exact, shifted by half its width (IoU 1/3), slightly off (IoU 0.81), not visible
+    trace.true_box = np.array(
+        [[0.1, 0.1, 0.3, 0.3], [0.2, 0.1, 0.4, 0.3], [0.1, 0.1, 0.3, 0.28], [np.nan] * 4]
+    )
+    assert detection_rate(trace) == pytest.approx(2 / 3)
+    trace.true_box = np.zeros((0, 4))  # an old trace without true boxes
+    assert detection_rate(trace) is None

@@ -315,6 +315,19 @@ def test_killed_training_resumes_to_the_planned_step_count(
     saved_part = at_kill["buffer"]["size"]
     assert np.array_equal(final["buffer"]["states"][:saved_part], at_kill["buffer"]["states"])
     assert json.loads((out / "summary.json").read_text())["steps"] == planned
+    # Rows the killed run wrote after its checkpoint were dropped: no episode twice.
+    import csv
+
+    rows = list(csv.DictReader((out / "episodes.csv").open()))
+    episodes = [int(r["episode"]) for r in rows]
+    assert len(episodes) == len(set(episodes))
+    steps = [int(r["step"]) for r in rows]
+    assert steps == sorted(steps)
+    # A fresh run into the same directory is refused instead of mixing two runs.
+    again = subprocess.run(
+        _train_cmd(out, servers, planned), capture_output=True, text=True, timeout=120, check=False
+    )
+    assert again.returncode == 2 and "--resume" in again.stdout
 
 
 def test_training_survives_a_sim_server_dying(servers: list[str], tmp_path: Path) -> None:
@@ -356,3 +369,50 @@ def test_vector_env_starts_without_a_dead_server_and_refuses_when_none_answers(
         vec.close()
     with pytest.raises(AllSimsUnavailable, match="start-up"):
         RemoteVectorEnv([dead], 1, LONG, retry=FAST_RETRY)
+
+
+def test_client_reports_a_server_that_resets_connections_as_unavailable() -> None:
+    import socket
+    import threading
+
+    from trainer_client.sim_client import SimClient, SimUnavailable
+
+    listener = socket.socket()
+    listener.bind(("127.0.0.1", 0))
+    listener.listen(8)
+    port = listener.getsockname()[1]
+    stop = threading.Event()
+
+    def accept_and_close() -> None:
+        listener.settimeout(0.2)
+        for _ in range(50):  # bounded: at most 50 connections or 10 s
+            if stop.is_set():
+                return
+            try:
+                conn, _ = listener.accept()
+            except TimeoutError:
+                continue
+            conn.close()
+
+    thread = threading.Thread(target=accept_and_close, daemon=True)
+    thread.start()
+    try:
+        client = SimClient(f"http://127.0.0.1:{port}", retry=RetryPolicy(attempts=1))
+        with pytest.raises(SimUnavailable):
+            client.health()
+    finally:
+        stop.set()
+        thread.join(timeout=5)
+        listener.close()
+
+
+def test_vector_env_places_envs_elsewhere_when_a_server_is_full(servers: list[str]) -> None:
+    with LocalSimServer(extra_args=["--max-envs", "1"]) as tight:
+        vec = RemoteVectorEnv([tight, servers[0]], 3, LONG, retry=FAST_RETRY)
+        try:
+            assert [s.server for s in vec.slots] == [0, 1, 1]  # slot 2's home is at its cap
+            vec.reset()
+            _, _, _, _, infos = vec.step(np.zeros((3, 4)))
+            assert not infos["lost"].any()
+        finally:
+            vec.close()

@@ -39,8 +39,13 @@ def save_atomic(obj: Any, path: Path) -> None:
         os.close(dir_fd)
 
 
-def load(path: Path) -> Any:
+def load(path: Path, weights_only: bool = False) -> Any:
+    """``weights_only``: refuse anything but tensors and plain data (files from others).
+
+    The trainer's own checkpoints hold numpy arrays and RNG states, which need the
+    full unpickler; policy files a user is handed are loaded with ``weights_only``.
+    """
     try:
-        return torch.load(Path(path), map_location="cpu", weights_only=False)
-    except (OSError, RuntimeError, EOFError) as exc:
+        return torch.load(Path(path), map_location="cpu", weights_only=weights_only)
+    except (OSError, RuntimeError, EOFError, ValueError) as exc:
         raise CheckpointError(f"could not read checkpoint {path}: {exc}") from exc

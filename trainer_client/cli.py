@@ -32,7 +32,7 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
     train.add_argument("--out", help="run directory (default runs/train)")
     train.add_argument("--seed", type=int)
     train.add_argument("--device", help="torch device: cpu (default) or cuda")
-    train.add_argument("--threads", type=int, help="torch CPU threads (default 2)")
+    train.add_argument("--threads", type=int, help="torch CPU threads (default 1)")
     train.add_argument("--config", help="a JSON TrainConfig; the flags above override its fields")
     train.add_argument("--resume", action="store_true", help="continue the run in --out")
     train.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -63,11 +63,16 @@ def _demo(args: argparse.Namespace) -> int:
     return main(args)
 
 
+def split_list(spec: str) -> list[str]:
+    """``a,b, c`` → ``["a", "b", "c"]``: the form of every list flag."""
+    return [item.strip() for item in spec.split(",") if item.strip()]
+
+
 @contextlib.contextmanager
 def sim_urls(spec: str | None) -> Iterator[list[str]]:
     """The given URLs, or one local sim server for as long as the block runs."""
     if spec:
-        yield [u.strip() for u in spec.split(",") if u.strip()]
+        yield split_list(spec)
         return
     from trainer_client.local_server import LocalSimServer
 
@@ -77,7 +82,7 @@ def sim_urls(spec: str | None) -> Iterator[list[str]]:
 
 
 def _train(args: argparse.Namespace) -> int:
-    from trainer_client.training import TrainConfig, run
+    from trainer_client.training import RunExists, TrainConfig, run
 
     base = json.loads(Path(args.config).read_text()) if args.config else {}
     flags = {
@@ -93,19 +98,24 @@ def _train(args: argparse.Namespace) -> int:
         base["progress"] = False
     with sim_urls(args.sim) as urls:
         config = TrainConfig.model_validate({**base, "sims": urls})
-        summary = run(config, resume=args.resume)
+        try:
+            summary = run(config, resume=args.resume)
+        except RunExists as exc:
+            print(f"chaser train: {exc}")
+            return 2
     print(json.dumps(summary, indent=2))
     return 0
 
 
 def _eval(args: argparse.Namespace) -> int:
     from trainer_client.evaluate import EvalConfig, EvalError, evaluate
+    from trainer_client.policy import PolicyError
 
     fields = {
         "policy": args.policy,
         "compare": args.compare,
         "obs": args.obs,
-        "scenarios": [x.strip() for x in args.scenario.split(",") if x.strip()],
+        "scenarios": split_list(args.scenario),
         "episodes": args.episodes,
         "out": args.out,
         "train_run": args.train_run,
@@ -116,7 +126,7 @@ def _eval(args: argparse.Namespace) -> int:
     with sim_urls(args.sim) as urls:
         try:
             metrics = evaluate(EvalConfig.model_validate({**fields, "sims": urls}))
-        except EvalError as exc:
+        except (EvalError, PolicyError) as exc:
             print(f"chaser eval: {exc}")
             return 2
     per_scenario = {name: entry["scenarios"] for name, entry in metrics["controllers"].items()}

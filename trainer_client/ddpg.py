@@ -56,10 +56,11 @@ class DDPGConfig(BaseModel):
     gamma: float = Field(0.99, gt=0, le=1, description="discount factor γ")
     batch_size: int = Field(128, ge=1, description="minibatch size B")
     actor_lr: float = Field(
-        1e-4,
+        1e-3,
         gt=0,
-        description="actor learning rate ηπ; Table 1 has 1e-3, which pulled the residual "
-        "off the PID within 6 k updates here (tracked 99.9 % → 10.5 % on 'straight')",
+        description="actor learning rate ηπ; the shipped recipe (policies/recipe.json) "
+        "uses 1e-4: with 1e-3 and no residual penalty the residual left the PID within "
+        "6 k updates here (tracked 99.9 % → 10.5 % on 'straight')",
     )
     critic_lr: float = Field(1e-3, gt=0, description="critic learning rate ηQ")
     buffer_size: int = Field(100_000, ge=1, description="replay buffer size N")

@@ -2,9 +2,10 @@
 
 Every controller meets the same intruders: episode k of a scenario has the same
 seed for the policy and for the PID (the vector env's ``lanes``), and all of them
-fly at once, one batched request per server per step. Evaluation seeds come from
-``EVAL_SEED``, a seed base no training run uses (training hashes its own
-``--seed`` with env slots), so no evaluation episode was seen in training.
+fly at once, one batched request per server per step. Evaluation episodes are
+seeded by hashing ``EVAL_SEED`` with (scenario × 1000 + episode); training hashes
+its ``--seed`` with (env slot, episode count). The two meet only if a training run
+is given ``--seed 20251213``, so the evaluation episodes were not seen in training.
 
 Scenario specs: a scenario name; ``all`` (the eight named scenarios, then the
 mixed track and the endurance run); ``mixed`` (paper §6.5: one 17 500-step
@@ -136,12 +137,23 @@ def _custom(path: str, env: Any, episodes: int) -> EvalScenario:
     return EvalScenario(f"custom:{Path(path).stem}", cfg, episodes, {})
 
 
-def load_controller(spec: str) -> Controller:
+def load_controller(spec: str, env: EnvConfig) -> Controller:
+    """``pid`` (its derivatives and integrals on the env's dt) or a policy file."""
     if spec == "pid":
-        from trainer_client.pid import PIDController
+        from trainer_client.pid import PIDConfig, PIDController
 
-        return PIDController()
+        return PIDController(PIDConfig().model_copy(update={"dt": env.dt}))
     return load_policy(spec)
+
+
+def policy_env(config: EvalConfig) -> EvalConfig:
+    """Evaluate under the env the policy was trained with (camera, limits, history)."""
+    if config.policy == "pid":
+        return config
+    trained = load_policy(config.policy).meta.get("env")
+    if not trained:
+        return config
+    return config.model_copy(update={"env": EnvConfig.model_validate(trained)})
 
 
 @dataclass
@@ -152,7 +164,7 @@ class _Recorder:
 
     @classmethod
     def new(cls) -> _Recorder:
-        return cls({name: [] for name in TRACE_ARRAYS})
+        return cls({name: [] for name in (*TRACE_ARRAYS, "true_box")})
 
     def add(self, result: StepResult, action: np.ndarray, value: float) -> None:
         c, info, terms, obs = self.columns, result.info, result.reward_terms, result.observation
@@ -167,12 +179,14 @@ class _Recorder:
         c["intruder_xyz"].append(info.intruder.position)
         c["chaser_yaw"].append(info.chaser.rpy[2])
         c["box"].append((obs.x_low, obs.y_low, obs.x_high, obs.y_high))
+        t = info.true_box
+        c["true_box"].append((t.x_low, t.y_low, t.x_high, t.y_high) if t else (np.nan,) * 4)
         c["action"].append(action)
         c["value"].append(value)
 
     def array(self, name: str) -> np.ndarray:
         dtype = bool if name == "visible" else np.float64
-        width = {"chaser_xyz": 3, "intruder_xyz": 3, "box": 4, "action": 4}.get(name)
+        width = {"chaser_xyz": 3, "intruder_xyz": 3, "box": 4, "true_box": 4, "action": 4}.get(name)
         values = np.asarray(self.columns[name], dtype=dtype)
         return values.reshape(-1, width) if width else values
 
@@ -196,6 +210,7 @@ class _Recorder:
             box=a("box"),
             action=a("action"),
             value=a("value"),
+            true_box=a("true_box"),
         )
 
 
@@ -240,6 +255,12 @@ def run_scenario(
                         (frames_dir / name).write_bytes(vec.render(ci * k, fmt="jpeg"))
                         frames[ci][step] = name
             states, _, terminated, truncated, infos = vec.step(actions)
+            if infos["lost"].any():
+                # The vector env moved the env and started a new episode: this one
+                # cannot be finished, and a restarted one would not meet the same
+                # intruder as its counterpart. A measurement fails loudly instead.
+                events = "; ".join(str(e) for e in vec.events)
+                raise EvalError(f"a sim server failed during {scenario.name}: {events}")
             step += 1
             for i in np.flatnonzero(infos["active"]):
                 result = vec.results[i]
@@ -282,10 +303,11 @@ class ControllerResult(BaseModel):
 
 def evaluate(config: EvalConfig) -> dict[str, Any]:
     """Run the evaluation, write traces, ``metrics.json`` and the report; return metrics."""
+    config = policy_env(config)
     scenarios = resolve_scenarios(config)
-    controllers = [load_controller(config.policy)]
+    controllers = [load_controller(config.policy, config.env)]
     if config.compare:
-        controllers.append(load_controller(config.compare))
+        controllers.append(load_controller(config.compare, config.env))
     names = [c.name for c in controllers]
     if len(set(names)) != len(names):
         raise EvalError(f"two controllers named {names[0]!r}: compare different kinds")

@@ -11,6 +11,9 @@ on hand-made traces. Definitions:
   controller cannot score well by failing fast;
 * mean chase distance and mean trajectory error (the chaser's distance to the path
   the intruder has flown so far), in metres, over the steps flown;
+* detection rate: the share of steps with the intruder in view whose observed box
+  matches the true box at IoU ≥ 0.5 (1 by construction with oracle observations;
+  the detector's figure in detector mode);
 * value error: mean |G_t − Q(s_t, a_t)|, G_t the discounted return-to-go (bootstrapped
   with the critic's value of the next state when the episode was cut by its step
   limit), in the reward the critic learned (the paper's plus the training offset).
@@ -18,6 +21,7 @@ on hand-made traces. Definitions:
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -71,6 +75,8 @@ class EpisodeTrace:
     value_offset: float = 0.0
     """The critic values ``reward + value_offset`` (the offset it was trained with)."""
     frames: dict[int, str] = field(default_factory=dict)
+    true_box: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))
+    """The oracle box per step (NaN where not visible), to score the observed ``box``."""
 
     @property
     def steps(self) -> int:
@@ -87,20 +93,17 @@ class EpisodeTrace:
             "value_offset": self.value_offset,
             "frames": {str(k): v for k, v in self.frames.items()},
         }
-        arrays = {name: getattr(self, name) for name in TRACE_ARRAYS}
-        np.savez_compressed(path, meta=np.array(repr(meta)), **arrays)
+        arrays = {name: getattr(self, name) for name in (*TRACE_ARRAYS, "true_box")}
+        np.savez_compressed(path, meta=np.array(json.dumps(meta)), **arrays)
 
     @classmethod
     def load(cls, path: Path) -> EpisodeTrace:
-        import ast
-
         with np.load(path) as data:
-            meta: dict[str, Any] = ast.literal_eval(str(data["meta"]).replace("nan", "None"))
-            if meta.get("tail_value") is None:
-                meta["tail_value"] = float("nan")
+            meta: dict[str, Any] = json.loads(str(data["meta"]))
             arrays = {name: data[name] for name in TRACE_ARRAYS}
+            true_box = data["true_box"] if "true_box" in data else np.zeros((0, 4))
         frames = {int(k): v for k, v in meta.pop("frames").items()}
-        return cls(**meta, **arrays, frames=frames)
+        return cls(**meta, **arrays, frames=frames, true_box=true_box)
 
 
 class EpisodeMetrics(BaseModel):
@@ -120,6 +123,7 @@ class EpisodeMetrics(BaseModel):
     mean_trajectory_error_m: float
     longest_lost_streak: int
     value_error: float | None
+    detection_rate: float | None = None
 
 
 class SegmentMetrics(BaseModel):
@@ -155,6 +159,7 @@ class ScenarioMetrics(BaseModel):
     terminated_episodes: int
     longest_lost_streak: int
     mean_value_error: float | None
+    detection_rate: float | None = None
 
 
 def longest_run(mask: np.ndarray) -> int:
@@ -214,7 +219,27 @@ def episode_metrics(trace: EpisodeTrace, gamma: float = 0.99) -> EpisodeMetrics:
         mean_trajectory_error_m=_mean(trace.trajectory_error),
         longest_lost_streak=streak,
         value_error=value_error(trace, gamma),
+        detection_rate=detection_rate(trace),
     )
+
+
+def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """IoU of two (N, 4) arrays of (x_low, y_low, x_high, y_high) boxes, row by row."""
+    w = np.clip(np.minimum(a[:, 2], b[:, 2]) - np.maximum(a[:, 0], b[:, 0]), 0, None)
+    h = np.clip(np.minimum(a[:, 3], b[:, 3]) - np.maximum(a[:, 1], b[:, 1]), 0, None)
+    inter = w * h
+    area = (a[:, 2] - a[:, 0]) * (a[:, 3] - a[:, 1]) + (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])
+    return np.where(area - inter > 0, inter / np.maximum(area - inter, 1e-12), 0.0)
+
+
+def detection_rate(trace: EpisodeTrace) -> float | None:
+    """Share of in-view steps whose observed box has IoU ≥ 0.5 with the true box."""
+    if len(trace.true_box) != trace.steps:
+        return None
+    seen = np.asarray(trace.visible, dtype=bool) & np.isfinite(trace.true_box).all(axis=1)
+    if not seen.any():
+        return None
+    return float(np.mean(box_iou(trace.box[seen], trace.true_box[seen]) >= 0.5))
 
 
 def trailing_run(mask: np.ndarray) -> int:
@@ -259,6 +284,8 @@ def scenario_metrics(episodes: list[EpisodeMetrics]) -> ScenarioMetrics:
     ttt = sum(e.ttt for e in episodes)
     errors = [e.value_error for e in episodes if e.value_error is not None]
     steps = [max(1, e.steps) for e in episodes]
+    rated = [(e.detection_rate, e.ttt) for e in episodes if e.detection_rate is not None]
+    detection = sum(r * n for r, n in rated) / max(1, sum(n for _, n in rated)) if rated else None
     return ScenarioMetrics(
         scenario=episodes[0].scenario,
         controller=episodes[0].controller,
@@ -281,4 +308,5 @@ def scenario_metrics(episodes: list[EpisodeMetrics]) -> ScenarioMetrics:
         terminated_episodes=sum(e.terminated for e in episodes),
         longest_lost_streak=max(e.longest_lost_streak for e in episodes),
         mean_value_error=float(np.mean(errors)) if errors else None,
+        detection_rate=detection,
     )

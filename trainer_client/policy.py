@@ -21,6 +21,8 @@ from trainer_client.pid import PIDConfig, PIDController
 
 POLICY_FORMAT = "chaser-policy/1"
 SHIPPED_POLICY = Path(__file__).parent / "policies" / "shipped.pt"
+RECIPE = SHIPPED_POLICY.parent / "recipe.json"
+"""The ``TrainConfig`` fields the shipped policy was trained with beyond the defaults."""
 
 
 class PolicyError(Exception):
@@ -35,7 +37,8 @@ class Controller(Protocol):
     def act(self, states: np.ndarray) -> np.ndarray: ...
 
     def value(self, states: np.ndarray, actions: np.ndarray) -> np.ndarray | None:
-        """Q(s, a) in reward units, or ``None`` for a controller without a critic."""
+        """Q(s, a) in the critic's reward units (the paper's plus the training offset),
+        or ``None`` for a controller without a critic."""
 
 
 class ActorController:
@@ -108,7 +111,7 @@ def load_policy(spec: str) -> ActorController:
     if not path.exists():
         raise PolicyError(f"no policy file at {path}")
     try:
-        data = checkpoint.load(path)
+        data = checkpoint.load(path, weights_only=True)
     except checkpoint.CheckpointError as exc:
         raise PolicyError(str(exc)) from exc
     if not isinstance(data, dict) or data.get("format") != POLICY_FORMAT:
@@ -124,6 +127,7 @@ def load_policy(spec: str) -> ActorController:
     if data.get("base") == "pid":
         base = PIDController(PIDConfig.model_validate(data["pid"]))
     scale = float(data.get("reward_scale", 1.0))
-    controller = ActorController(actor, data, critic, scale, base)
+    name = "ddpg+pid" if base is not None else "ddpg"  # a residual says what it is on
+    controller = ActorController(actor, data, critic, scale, base, name=name)
     controller.value_offset = float(data.get("reward_offset", 0.0))
     return controller

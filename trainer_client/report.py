@@ -37,7 +37,7 @@ TITLE = "Chaser evaluation report"
 LONG_TRACKS = ("mixed", "endurance")
 """One-episode tracks whose total reward is not comparable with a 1500-step episode's."""
 PREFERRED_CONTROLLER = "ddpg"
-CONTROLLER_COLOURS = {"ddpg": "tab:blue", "pid": "tab:orange"}
+CONTROLLER_COLOURS = {"ddpg": "tab:blue", "ddpg+pid": "tab:blue", "pid": "tab:orange"}
 OTHER_COLOURS = ("tab:green", "tab:red", "tab:purple", "tab:brown")
 DPI = 100
 
@@ -84,7 +84,7 @@ class ReportData:
 
     def traces_of(self, scenario: str) -> list[EpisodeTrace]:
         """Traces of one scenario, the preferred controller's first."""
-        names = sorted(self.traces, key=lambda n: n != PREFERRED_CONTROLLER)
+        names = sorted(self.traces, key=lambda n: not n.startswith(PREFERRED_CONTROLLER))
         return [t for n in names for t in self.traces[n] if t.scenario == scenario]
 
 
@@ -662,7 +662,7 @@ def _document(data: ReportData, figures: list[Block]) -> list[Block]:
     for c in controllers:
         blocks += [Heading(3, c), _results_table(data, c)]
     if len(controllers) >= 2:
-        a, b = sorted(controllers[:2], key=lambda n: n != PREFERRED_CONTROLLER)
+        a, b = sorted(controllers[:2], key=lambda n: not n.startswith(PREFERRED_CONTROLLER))
         blocks += [Heading(2, f"{a} vs {b}: tracking accuracy"), _comparison_table(data, a, b)]
     else:
         blocks += [

@@ -6,8 +6,10 @@ Bodies are built and parsed by the ``shared_schemas`` models (pydantic's Rust
 JSON), so the client and the server cannot disagree about the format.
 
 Connection failures are retried with exponential backoff only where the request
-cannot have reached the server (refused, or the kept-alive socket was found closed
-before anything was read); a step that may have been applied is never sent twice.
+cannot have reached the server (connection refused). A kept-alive socket found
+closed is reopened and the request sent once more: that is the server having closed
+an idle connection (its keep-alive timeout); a server that died in the middle of a
+request has lost its envs anyway. Any other failure is not retried.
 When the retries run out the client raises ``SimUnavailable``, which the vector
 env turns into "move these envs to another server".
 """
@@ -105,9 +107,9 @@ class SimClient:
         or when the connection broke after the request may have been applied.
         """
         headers = {"Content-Type": content_type} if content_type else {}
-        pauses = [*self.retry.pauses(), None]
+        pauses = self.retry.pauses()
         reopened = False
-        for pause in pauses:
+        while True:
             conn = self._connection()
             try:
                 conn.request(method, path, body=body, headers=headers)
@@ -115,15 +117,15 @@ class SimClient:
                 data = response.read()
             except RECONNECT_ERRORS as exc:
                 self.close()
-                if not reopened:
-                    reopened = True  # the idle keep-alive socket was stale
+                if not reopened:  # a kept-alive socket the server closed while idle
+                    reopened = True
                     continue
                 raise SimUnavailable(self.base_url, f"{type(exc).__name__}: {exc}") from exc
             except NOT_SENT_ERRORS as exc:
                 self.close()
-                if pause is None:
+                if not pauses:
                     raise SimUnavailable(self.base_url, f"{type(exc).__name__}: {exc}") from exc
-                time.sleep(pause)
+                time.sleep(pauses.pop(0))
                 continue
             except (OSError, http.client.HTTPException) as exc:
                 self.close()
@@ -131,7 +133,6 @@ class SimClient:
             if response.will_close:
                 self.close()
             return response.status, response.getheader("Content-Type", ""), data
-        raise AssertionError("unreachable")
 
     def _call(
         self, method: str, path: str, model: type[M] | None, body: BaseModel | None = None

@@ -33,12 +33,13 @@ from shared_schemas.sim import ACTION_SIZE, StepResult
 from shared_schemas.version import PACKAGE_VERSION
 from trainer_client import checkpoint
 from trainer_client.ddpg import DDPG, DDPGConfig
+from trainer_client.metrics import discounted_returns
 from trainer_client.noise import OUNoise
-from trainer_client.pid import PIDController
+from trainer_client.pid import PIDConfig, PIDController
 from trainer_client.policy import POLICY_FORMAT
 from trainer_client.replay import ReplayBuffer
 from trainer_client.run_log import RunLog
-from trainer_client.vector_env import RemoteVectorEnv
+from trainer_client.vector_env import AllSimsUnavailable, RemoteVectorEnv
 
 log = logging.getLogger(__name__)
 
@@ -96,17 +97,15 @@ class EpisodeTally:
         self.values.append(value)
 
     def value_error(self, gamma: float, tail_value: float) -> float:
-        """Mean |G_t − Q(s_t, a_t)| over the episode (G_t: discounted return-to-go).
+        """Mean |G_t − Q(s_t, a_t)| over the episode, as ``metrics.value_error`` defines it.
 
         ``tail_value`` bootstraps a truncated episode's return with the critic's
         value of its last state; it is 0 after a termination.
         """
-        g = tail_value
-        errors = []
-        for r, q in zip(reversed(self.rewards), reversed(self.values), strict=True):
-            g = r + gamma * g
-            errors.append(abs(g - q))
-        return float(np.mean(errors)) if errors else 0.0
+        if not self.rewards:
+            return 0.0
+        returns = discounted_returns(np.asarray(self.rewards), gamma, tail_value)
+        return float(np.mean(np.abs(returns - np.asarray(self.values))))
 
 
 class Trainer:
@@ -128,13 +127,15 @@ class Trainer:
             theta=config.ddpg.ou_theta,
             sigma=config.ddpg.ou_sigma,
         )
-        self.base = PIDController() if config.ddpg.base_controller == "pid" else None
+        pid = PIDConfig().model_copy(update={"dt": config.env.dt})
+        self.base = PIDController(pid) if config.ddpg.base_controller == "pid" else None
         self.steps = 0
         self.episodes = 0
         self.update_credit = 0.0
         self.wall_s = 0.0
         self.vec: RemoteVectorEnv | None = None
         self._vec_state: dict[str, Any] | None = None
+        self.resumed = False
 
     # ---- state ------------------------------------------------------------------------
 
@@ -167,6 +168,7 @@ class Trainer:
         self.update_credit = float(state["update_credit"])
         self.wall_s = float(state["wall_s"])
         self._vec_state = state.get("vec")
+        self.resumed = True
 
     def save(self) -> None:
         """The checkpoint, the current policy, and a snapshot of it for learning curves."""
@@ -246,7 +248,9 @@ class Trainer:
         out = cfg.out
         out.mkdir(parents=True, exist_ok=True)
         (out / CONFIG_NAME).write_text(cfg.model_dump_json(indent=2))
-        run_log = RunLog(out, tensorboard=cfg.tensorboard)
+        run_log = RunLog(
+            out, tensorboard=cfg.tensorboard, resume_step=self.steps if self.resumed else None
+        )
         self.vec = vec = RemoteVectorEnv(cfg.sims, cfg.envs, cfg.env, seed=cfg.seed)
         if self._vec_state:
             vec.load_state_dict(self._vec_state)
@@ -334,6 +338,9 @@ class Trainer:
                     self.save()
                     last_save = self.steps
             self.save()
+        except AllSimsUnavailable:
+            self.save()  # keep what was learned since the last checkpoint, then give up
+            raise
         finally:
             bar.close()
             pool.shutdown(wait=True)
@@ -395,15 +402,21 @@ def _progress(total: int, done: int, enabled: bool) -> Any:
     return tqdm(total=total, initial=done, disable=not enabled, unit="step", dynamic_ncols=True)
 
 
+class RunExists(Exception):
+    """A fresh run was asked for in a directory that holds one: resume it or move on."""
+
+
 def run(config: TrainConfig, resume: bool = False) -> dict[str, Any]:
     """Start a run, or continue the one in ``config.out`` to its planned step count."""
     path = config.out / CHECKPOINT_NAME
+    if path.exists() and not resume:
+        raise RunExists(f"{config.out} holds a run: --resume to continue it, or another --out")
     if resume and path.exists():
         state = checkpoint.load(path)
         saved = TrainConfig.model_validate(state["config"])
         # The plan (steps, hyper-parameters, seed) is the saved one; only where the sims
         # are and how this process runs (threads, device, progress) may change.
-        runtime = {"sims", "threads", "device", "progress", "tensorboard"}
+        runtime = {"sims", "out", "threads", "device", "progress", "tensorboard"}
         config = saved.model_copy(update={k: getattr(config, k) for k in runtime})
         trainer = Trainer(config)
         trainer.load_state_dict(state)

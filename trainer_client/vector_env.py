@@ -41,6 +41,7 @@ from trainer_client.sim_client import RetryPolicy, SimClient, SimClientError, Si
 log = logging.getLogger(__name__)
 
 NOT_FOUND = 404
+SERVICE_UNAVAILABLE = 503
 
 
 class AllSimsUnavailable(Exception):
@@ -134,26 +135,51 @@ class RemoteVectorEnv(gym.vector.VectorEnv[np.ndarray, np.ndarray, np.ndarray]):
     # ---- placement ------------------------------------------------------------------
 
     def _create_all(self) -> EnvCreated:
-        """An env per slot, on its home server or, if that is down, on the least loaded.
+        """An env per slot, on its home server or, if that is down or full, elsewhere.
 
-        At start-up no waiting: if no server answers at all, the URLs are likely wrong.
+        At start-up there is no waiting: if no server answers, the URLs are likely wrong.
         """
-        first: EnvCreated | None = None
-        for slot in self.slots:
-            while True:
-                alive = self._alive()
-                if not alive:
-                    urls = ", ".join(s.url for s in self.servers)
-                    raise AllSimsUnavailable(f"no sim server answered at start-up: {urls}")
-                target = slot.home if self.servers[slot.home].alive else self._least_loaded()
-                try:
-                    created = self._place(slot, target)
-                    break
-                except SimUnavailable as exc:
-                    self._mark_down(target, exc.reason)
-            first = first or created
+        full: set[int] = set()
+        created = [self._ensure_env(slot, full, wait=False) for slot in self.slots]
+        first = next((c for c in created if c is not None), None)
         assert first is not None
         return first
+
+    def _choose(self, slot: Slot, full: set[int], wait: bool) -> int:
+        """Where the slot's env should live: home when it can, else where it is, else
+        the least loaded server that answers and has room."""
+        if slot.env_id is not None and self.servers[slot.server].alive:
+            home = self.servers[slot.home]
+            go_home = slot.server != slot.home and home.alive and slot.home not in full
+            return slot.home if go_home else slot.server
+        if self.servers[slot.home].alive and slot.home not in full:
+            return slot.home
+        return self._least_loaded(full, wait)
+
+    def _ensure_env(self, slot: Slot, full: set[int], wait: bool = True) -> EnvCreated | None:
+        """Give the slot an env on the server ``_choose`` picks; the creation reply if new."""
+        while True:
+            target = self._choose(slot, full, wait)
+            if target == slot.server and slot.env_id is not None:
+                return None
+            self._drop(slot)
+            try:
+                created = self._place(slot, target)
+            except SimUnavailable as exc:
+                self._mark_down(target, exc.reason)
+                continue
+            except SimClientError as exc:
+                if exc.status != SERVICE_UNAVAILABLE:
+                    raise
+                full.add(target)  # at its env cap: try the others
+                continue
+            if slot.episodes or wait:
+                self._event(
+                    "env_moved",
+                    self.servers[target].url,
+                    f"slot {slot.index} now env {slot.env_id}",
+                )
+            return created
 
     def _place(self, slot: Slot, server: int) -> EnvCreated:
         created = self.servers[server].client.create_env(self.env_config)
@@ -163,10 +189,16 @@ class RemoteVectorEnv(gym.vector.VectorEnv[np.ndarray, np.ndarray, np.ndarray]):
     def _alive(self) -> list[int]:
         return [i for i, s in enumerate(self.servers) if s.alive]
 
-    def _least_loaded(self) -> int:
+    def _least_loaded(self, full: set[int], wait: bool = True) -> int:
         alive = self._alive()
         if not alive:
+            if not wait:
+                urls = ", ".join(s.url for s in self.servers)
+                raise AllSimsUnavailable(f"no sim server answered at start-up: {urls}")
             alive = self._wait_for_any_server()
+        alive = [i for i in alive if i not in full]
+        if not alive:
+            raise AllSimsUnavailable("every sim server that answers is at its env cap (503)")
         load = {i: 0 for i in alive}
         for slot in self.slots:
             if slot.server in load:
@@ -218,24 +250,14 @@ class RemoteVectorEnv(gym.vector.VectorEnv[np.ndarray, np.ndarray, np.ndarray]):
 
     def _reset_slot(self, slot: Slot, options: dict[str, Any] | None = None) -> ResetResponse:
         """Start the slot's next episode, on a working server (its home when it can)."""
+        full: set[int] = set()
         while True:
+            self._ensure_env(slot, full)
+            assert slot.env_id is not None
             target = slot.server
-            if not self.servers[target].alive or slot.env_id is None:
-                target = slot.home if self.servers[slot.home].alive else self._least_loaded()
-            elif slot.server != slot.home and self.servers[slot.home].alive:
-                target = slot.home
+            seed = episode_seed(self.seed_base, self.lanes[slot.index], slot.episodes)
+            opts = options or {}
             try:
-                if target != slot.server or slot.env_id is None:
-                    self._drop(slot)
-                    self._place(slot, target)
-                    self._event(
-                        "env_moved",
-                        self.servers[target].url,
-                        f"slot {slot.index} now env {slot.env_id}",
-                    )
-                assert slot.env_id is not None
-                seed = episode_seed(self.seed_base, self.lanes[slot.index], slot.episodes)
-                opts = options or {}
                 reply = self.servers[target].client.reset(
                     slot.env_id,
                     seed=seed,
@@ -251,7 +273,6 @@ class RemoteVectorEnv(gym.vector.VectorEnv[np.ndarray, np.ndarray, np.ndarray]):
                     raise
                 self._event("env_recreated", self.servers[target].url, f"slot {slot.index}")
                 slot.env_id = None
-                slot.server = target
                 continue
             slot.episodes += 1
             self.results[slot.index] = reply
@@ -305,6 +326,7 @@ class RemoteVectorEnv(gym.vector.VectorEnv[np.ndarray, np.ndarray, np.ndarray]):
         futures = {
             s: self._pool.submit(self._step_server, s, items) for s, items in by_server.items()
         }
+        cf.wait(futures.values())  # no request still in flight if one of them raises
         replies: dict[str, StepResult] = {}
         failed: set[int] = set()
         for server, future in futures.items():
@@ -380,8 +402,8 @@ class RemoteVectorEnv(gym.vector.VectorEnv[np.ndarray, np.ndarray, np.ndarray]):
             slot.episodes = int(episodes)
 
     def close_extras(self, **kwargs: Any) -> None:
+        self._pool.shutdown(wait=True)  # first: the connections are not shared across threads
         for slot in self.slots:
             self._drop(slot)
-        self._pool.shutdown(wait=True)
         for link in self.servers:
             link.client.close()

@@ -1,0 +1,53 @@
+"""Make a training run the shipped policy: ``python -m trainer_client.ship RUN_DIR``.
+
+Copies the run's ``policy.pt`` to ``trainer_client/policies/shipped.pt`` (what
+``--policy shipped`` loads), its logs to ``policies/shipped_run/`` (the training
+curves of the report), and records how it was made in ``policies/shipped.json``.
+``make policy`` trains and ships in one command.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import shutil
+import time
+from pathlib import Path
+
+from trainer_client import checkpoint
+from trainer_client.policy import SHIPPED_POLICY
+
+RUN_FILES = ("episodes.csv", "train.csv", "config.json", "summary.json", "events.jsonl")
+
+
+def ship(run: Path, command: str) -> Path:
+    policy = checkpoint.load(run / "policy.pt")
+    target = SHIPPED_POLICY.parent
+    (target / "shipped_run").mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(run / "policy.pt", SHIPPED_POLICY)
+    for name in RUN_FILES:
+        if (run / name).exists():
+            shutil.copyfile(run / name, target / "shipped_run" / name)
+    record = {
+        "command": command,
+        "trained": policy["trained"],
+        "shipped": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
+        "machine": f"{platform.machine()}, {platform.system()}, Python {platform.python_version()}",
+        "size_bytes": SHIPPED_POLICY.stat().st_size,
+    }
+    record_path = target / "shipped.json"
+    record_path.write_text(json.dumps(record, indent=2) + "\n")
+    return record_path
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("run", type=Path, help="a chaser train run directory")
+    parser.add_argument("--command", required=True, help="the command that trained it")
+    args = parser.parse_args()
+    print(ship(args.run, args.command).read_text())
+
+
+if __name__ == "__main__":
+    main()
