@@ -5,11 +5,14 @@ resumed training process, and a sim server that dies in the middle of training.
 
 from __future__ import annotations
 
+import csv
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -23,9 +26,11 @@ from shared_schemas.config import EnvConfig
 from trainer_client.ddpg import DDPG, DDPGConfig
 from trainer_client.local_server import LocalSimServer, free_port
 from trainer_client.noise import OUNoise
+from trainer_client.policy import load_policy
 from trainer_client.remote_env import RemoteChaseEnv
 from trainer_client.replay import ReplayBuffer
-from trainer_client.sim_client import RetryPolicy
+from trainer_client.ship import ship
+from trainer_client.sim_client import RetryPolicy, SimClient, SimUnavailable
 from trainer_client.training import CHECKPOINT_NAME, TrainConfig, Trainer
 from trainer_client.vector_env import AllSimsUnavailable, RemoteVectorEnv
 
@@ -316,8 +321,6 @@ def test_killed_training_resumes_to_the_planned_step_count(
     assert np.array_equal(final["buffer"]["states"][:saved_part], at_kill["buffer"]["states"])
     assert json.loads((out / "summary.json").read_text())["steps"] == planned
     # Rows the killed run wrote after its checkpoint were dropped: no episode twice.
-    import csv
-
     rows = list(csv.DictReader((out / "episodes.csv").open()))
     episodes = [int(r["episode"]) for r in rows]
     assert len(episodes) == len(set(episodes))
@@ -372,11 +375,6 @@ def test_vector_env_starts_without_a_dead_server_and_refuses_when_none_answers(
 
 
 def test_client_reports_a_server_that_resets_connections_as_unavailable() -> None:
-    import socket
-    import threading
-
-    from trainer_client.sim_client import SimClient, SimUnavailable
-
     listener = socket.socket()
     listener.bind(("127.0.0.1", 0))
     listener.listen(8)
@@ -416,3 +414,17 @@ def test_vector_env_places_envs_elsewhere_when_a_server_is_full(servers: list[st
             assert not infos["lost"].any()
         finally:
             vec.close()
+
+
+def test_ship_copies_a_run_and_records_how_it_was_made(servers: list[str], tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    Trainer(_tiny_train_config(run, servers[:1], steps=40)).train()
+    record = json.loads(
+        ship(run, "chaser train --steps 40", target=tmp_path / "shipped").read_text()
+    )
+    assert record["command"] == "chaser train --steps 40"
+    assert record["trained"]["steps"] == 40 and record["size_bytes"] > 0
+    assert (tmp_path / "shipped" / "shipped_run" / "episodes.csv").exists()
+    controller = load_policy(str(tmp_path / "shipped" / "shipped.pt"))
+    assert controller.name == "ddpg+pid"
+    assert controller.act(np.zeros((1, 5, 8), dtype=np.float32)).shape == (1, 4)

@@ -21,11 +21,12 @@ from trainer_client.policy import SHIPPED_POLICY
 RUN_FILES = ("episodes.csv", "train.csv", "config.json", "summary.json", "events.jsonl")
 
 
-def ship(run: Path, command: str) -> Path:
-    policy = checkpoint.load(run / "policy.pt")
-    target = SHIPPED_POLICY.parent
+def ship(run: Path, command: str, target: Path = SHIPPED_POLICY.parent) -> Path:
+    """Copy the run's policy and logs into ``target``; returns the record's path."""
+    policy = checkpoint.load(run / "policy.pt", weights_only=True)
     (target / "shipped_run").mkdir(parents=True, exist_ok=True)
-    shutil.copyfile(run / "policy.pt", SHIPPED_POLICY)
+    shipped = target / SHIPPED_POLICY.name
+    shutil.copyfile(run / "policy.pt", shipped)
     for name in RUN_FILES:
         if (run / name).exists():
             shutil.copyfile(run / name, target / "shipped_run" / name)
@@ -34,7 +35,7 @@ def ship(run: Path, command: str) -> Path:
         "trained": policy["trained"],
         "shipped": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
         "machine": f"{platform.machine()}, {platform.system()}, Python {platform.python_version()}",
-        "size_bytes": SHIPPED_POLICY.stat().st_size,
+        "size_bytes": shipped.stat().st_size,
     }
     record_path = target / "shipped.json"
     record_path.write_text(json.dumps(record, indent=2) + "\n")
