@@ -21,7 +21,9 @@ from trainer_client.policy import SHIPPED_POLICY
 RUN_FILES = ("episodes.csv", "train.csv", "config.json", "summary.json", "events.jsonl")
 
 
-def ship(run: Path, command: str, target: Path = SHIPPED_POLICY.parent) -> Path:
+def ship(
+    run: Path, command: str, target: Path = SHIPPED_POLICY.parent, note: str | None = None
+) -> Path:
     """Copy the run's policy and logs into ``target``; returns the record's path."""
     policy = checkpoint.load(run / "policy.pt", weights_only=True)
     (target / "shipped_run").mkdir(parents=True, exist_ok=True)
@@ -37,6 +39,8 @@ def ship(run: Path, command: str, target: Path = SHIPPED_POLICY.parent) -> Path:
         "machine": f"{platform.machine()}, {platform.system()}, Python {platform.python_version()}",
         "size_bytes": shipped.stat().st_size,
     }
+    if note:
+        record["note"] = note
     record_path = target / "shipped.json"
     record_path.write_text(json.dumps(record, indent=2) + "\n")
     return record_path
@@ -46,8 +50,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("run", type=Path, help="a chaser train run directory")
     parser.add_argument("--command", required=True, help="the command that trained it")
+    parser.add_argument("--note", help="anything else a reader needs to reproduce it")
     args = parser.parse_args()
-    print(ship(args.run, args.command).read_text())
+    print(ship(args.run, args.command, note=args.note).read_text())
 
 
 if __name__ == "__main__":
