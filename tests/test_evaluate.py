@@ -58,14 +58,12 @@ def test_shipped_policy_and_pid_fly_the_same_episodes(sim: str, tmp_path: Path) 
     )
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
     printed = json.loads(done.stdout)
-    assert set(printed) == {"ddpg", "pid"}
+    assert set(printed) == {"ddpg+pid", "pid"}
     for scenario in ("straight", "high_speed"):
-        assert printed["ddpg"][scenario]["tracking_accuracy"] >= SHIPPED_MIN_ACCURACY
+        assert printed["ddpg+pid"][scenario]["tracking_accuracy"] >= SHIPPED_MIN_ACCURACY
     metrics = json.loads((out / "metrics.json").read_text())
-    ddpg, pid = (
-        metrics["controllers"]["ddpg"]["episodes"],
-        metrics["controllers"]["pid"]["episodes"],
-    )
+    controllers = metrics["controllers"]
+    ddpg, pid = controllers["ddpg+pid"]["episodes"], controllers["pid"]["episodes"]
     assert [e["seed"] for e in ddpg] == [e["seed"] for e in pid]  # the same intruders
     assert ddpg[0]["value_error"] is not None and pid[0]["value_error"] is None
     report = (out / "report.md").read_text()

@@ -9,6 +9,7 @@ and the error names the path.
 from __future__ import annotations
 
 import os
+import pickle
 from pathlib import Path
 from typing import Any
 
@@ -47,5 +48,5 @@ def load(path: Path, weights_only: bool = False) -> Any:
     """
     try:
         return torch.load(Path(path), map_location="cpu", weights_only=weights_only)
-    except (OSError, RuntimeError, EOFError, ValueError) as exc:
+    except (OSError, RuntimeError, EOFError, ValueError, pickle.UnpicklingError) as exc:
         raise CheckpointError(f"could not read checkpoint {path}: {exc}") from exc
