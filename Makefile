@@ -35,11 +35,14 @@ bench: venv
 	$(BIN)/python bench/sim_throughput.py
 	$(BIN)/python bench/trainer_throughput.py
 
-# Train the shipped policy from scratch (about 25 min on 2 cores) and ship it.
+# Train the shipped policy from scratch (about 25 min on 2 cores), pick its best
+# snapshot on validation seeds (about 6 min), and ship that.
 POLICY_CMD := chaser train --config trainer_client/policies/recipe.json --steps 200000 --seed 1 --out runs/shipped --no-progress
 policy: venv
 	$(BIN)/$(POLICY_CMD)
-	$(BIN)/python -m trainer_client.ship runs/shipped --command "$(POLICY_CMD)"
+	$(BIN)/python -m trainer_client.select runs/shipped --every 4 --episodes 3
+	$(BIN)/python -m trainer_client.ship runs/shipped --policy-file best_policy.pt \
+		--command "$(POLICY_CMD) && python -m trainer_client.select runs/shipped --every 4 --episodes 3"
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache

@@ -428,3 +428,13 @@ def test_ship_copies_a_run_and_records_how_it_was_made(servers: list[str], tmp_p
     controller = load_policy(str(tmp_path / "shipped" / "shipped.pt"))
     assert controller.name == "ddpg+pid"
     assert controller.act(np.zeros((1, 5, 8), dtype=np.float32)).shape == (1, 4)
+
+
+def test_snapshot_choice_takes_every_nth_and_the_last(tmp_path: Path) -> None:
+    from trainer_client.select import snapshots
+
+    (tmp_path / "snapshots").mkdir()
+    for steps in range(10_000, 110_000, 10_000):
+        (tmp_path / "snapshots" / f"policy_{steps:07d}.pt").write_bytes(b"")
+    chosen = [p.name for p in snapshots(tmp_path, 4)]
+    assert chosen == ["policy_0040000.pt", "policy_0080000.pt", "policy_0100000.pt"]
