@@ -7,6 +7,7 @@ import signal
 import sys
 import threading
 
+from detector_service import cli as detector_cli
 from sim_server import cli as sim_cli
 from trainer_client import cli as trainer_cli
 
@@ -16,6 +17,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
     sim_cli.add_commands(sub)
     trainer_cli.add_commands(sub)
+    detector_cli.add_commands(sub)
     return parser
 
 

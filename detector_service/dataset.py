@@ -1,0 +1,516 @@
+"""Labelled frames for the drone detector, rendered by the sim's own camera.
+
+Each frame is the chaser's camera image in a ``ChaseEnv`` flying random actions,
+labelled with the env's oracle box (the intruder's hull projected into the image,
+``None`` when out of view or occluded). The scene and the image are randomised the
+way a deployment varies: intruder distance and pose, chaser attitude, ground and
+building colours, random box buildings, sun direction and colour, sky gradient,
+night-like exposure, distance-dependent haze, motion blur, sensor noise, JPEG
+artefacts, several resolutions, and frames with no intruder (negatives).
+
+Output is the standard YOLO layout, so YOLOv5/YOLOv8 can train on it too::
+
+    OUT/images/{train,val,test}/NNNNNN.png
+    OUT/labels/{train,val,test}/NNNNNN.txt   # "0 xc yc w h" normalised, empty = negative
+    OUT/meta/{train,val,test}.jsonl          # the conditions of each image
+    OUT/data.yaml
+
+Each split draws from its own seed stream (``[seed, split]``), so the test split
+never shares an episode with training. The same config gives the same labels and
+meta, byte for byte.
+
+``python -m detector_service.dataset --out DIR --train N --val N --test N --seed S``
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import pybullet as p
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from shared_schemas.config import CameraConfig, EnvConfig, SpawnConfig
+from sim_server.camera import FAR_M, NEAR_M, PixelBox
+from sim_server.env import ChaseEnv
+
+SPLITS = ("train", "val", "test")
+CLASS_NAMES = ("drone",)
+HIDDEN_Z_M = -100.0
+"""Where a negative frame parks the intruder: under the ground, out of every view."""
+
+Range = tuple[float, float]
+
+
+class DatasetConfig(BaseModel):
+    """What to generate and how widely to randomise it."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    out: Path = Field(Path("data/detector"), description="output folder (YOLO layout)")
+    seed: int = Field(0, ge=0, description="root seed; split i draws from [seed, i]")
+    train: int = Field(1000, ge=0, description="images in the train split")
+    val: int = Field(200, ge=0, description="images in the val split")
+    test: int = Field(200, ge=0, description="images in the test split")
+    resolutions: list[tuple[int, int]] = Field(
+        [(320, 240), (160, 120)], min_length=1, description="(width, height), one per episode"
+    )
+    hfov_deg: float = Field(80.0, ge=20.0, le=150.0, description="camera horizontal FOV")
+    negative_fraction: float = Field(0.1, ge=0.0, le=1.0, description="share with no intruder")
+    frames_per_episode: int = Field(6, ge=1, description="frames taken per sim episode")
+    steps_between: tuple[int, int] = Field(
+        (1, 6), description="random-action control steps before each frame (inclusive)"
+    )
+    min_box_px: float = Field(2.0, ge=0.0, description="smaller positives are skipped")
+    distance_m: Range = Field((4.0, 40.0), description="intruder spawn distance")
+    altitude_m: Range = Field((6.0, 40.0), description="chaser spawn altitude")
+    buildings: tuple[int, int] = Field((0, 12), description="random box buildings (inclusive)")
+    action_scale: float = Field(
+        0.4, ge=0.0, le=1.0, description="random actions are uniform in [-s, s]^4"
+    )
+    night_prob: float = Field(0.15, ge=0.0, le=1.0, description="night-like dark exposure")
+    night_gain: Range = Field((0.12, 0.4), description="exposure gain of night frames")
+    gain: Range = Field((0.7, 1.3), description="exposure gain of day frames")
+    contrast: Range = Field((0.75, 1.25))
+    gamma: Range = Field((0.7, 1.4))
+    fog_prob: float = Field(0.3, ge=0.0, le=1.0, description="share of frames with haze")
+    fog_visibility_m: Range = Field(
+        (30.0, 400.0), description="haze: distance at which 95 % of the light is fog"
+    )
+    blur_prob: float = Field(0.3, ge=0.0, le=1.0, description="share with motion blur")
+    blur_px: tuple[int, int] = Field((3, 9), description="motion blur kernel length")
+    noise_sigma: Range = Field((0.0, 6.0), description="Gaussian sensor noise, grey levels")
+    jpeg_prob: float = Field(0.3, ge=0.0, le=1.0, description="share re-encoded as JPEG")
+    jpeg_quality: tuple[int, int] = Field((30, 90))
+
+    @model_validator(mode="after")
+    def _ranges_ordered(self) -> DatasetConfig:
+        for name in (
+            "steps_between",
+            "distance_m",
+            "altitude_m",
+            "buildings",
+            "night_gain",
+            "gain",
+            "contrast",
+            "gamma",
+            "fog_visibility_m",
+            "blur_px",
+            "noise_sigma",
+            "jpeg_quality",
+        ):
+            lo, hi = getattr(self, name)
+            if lo > hi:
+                raise ValueError(f"{name}: low {lo} exceeds high {hi}")
+        if self.steps_between[0] < 1:
+            raise ValueError("steps_between: at least one step before each frame")
+        lo_d, hi_d = self.distance_m
+        if lo_d < 3.0 or hi_d > 200.0:
+            raise ValueError("distance_m must lie in [3, 200] (the env's spawn limits)")
+        if self.altitude_m[0] < 2.0:
+            raise ValueError("altitude_m must be at least 2 m")
+        for w, h in self.resolutions:
+            CameraConfig(width=w, height=h)  # raises on sizes the camera refuses
+        return self
+
+    def counts(self) -> dict[str, int]:
+        return {"train": self.train, "val": self.val, "test": self.test}
+
+
+# ---- labels ---------------------------------------------------------------------------
+
+
+def yolo_line(box: PixelBox, width: int, height: int) -> str:
+    """``0 xc yc w h``, normalised to the image size."""
+    x0, y0, x1, y1 = box
+    xc, yc = (x0 + x1) / 2.0 / width, (y0 + y1) / 2.0 / height
+    bw, bh = (x1 - x0) / width, (y1 - y0) / height
+    return f"0 {xc:.6f} {yc:.6f} {bw:.6f} {bh:.6f}"
+
+
+def read_yolo_labels(path: Path | str, width: int, height: int) -> list[PixelBox]:
+    """Pixel boxes (x_low, y_low, x_high, y_high) of a YOLO label file."""
+    boxes: list[PixelBox] = []
+    for line in Path(path).read_text().splitlines():
+        if not line.strip():
+            continue
+        _, xc, yc, bw, bh = (float(v) for v in line.split())
+        boxes.append(
+            (
+                (xc - bw / 2.0) * width,
+                (yc - bh / 2.0) * height,
+                (xc + bw / 2.0) * width,
+                (yc + bh / 2.0) * height,
+            )
+        )
+    return boxes
+
+
+def data_yaml(out: Path) -> str:
+    """The ``data.yaml`` YOLOv5/YOLOv8 read (written by hand: no YAML dependency)."""
+    names = ", ".join(f"'{n}'" for n in CLASS_NAMES)
+    return (
+        f"path: {out.resolve()}\n"
+        "train: images/train\n"
+        "val: images/val\n"
+        "test: images/test\n"
+        f"nc: {len(CLASS_NAMES)}\n"
+        f"names: [{names}]\n"
+    )
+
+
+# ---- rendering and post-processing ------------------------------------------------------
+
+
+def _uniform(rng: np.random.Generator, r: Sequence[float]) -> float:
+    return float(rng.uniform(r[0], r[1]))
+
+
+def _integer(rng: np.random.Generator, r: Sequence[int]) -> int:
+    return int(rng.integers(r[0], r[1] + 1))
+
+
+def _render(
+    env: ChaseEnv, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+    """RGB, metric depth and sky mask of the chaser's view under a random sun."""
+    cam = env.camera
+    pose = cam.pose(env.chaser.read())
+    elevation = _uniform(rng, (15.0, 85.0))
+    azimuth = _uniform(rng, (-180.0, 180.0))
+    el, az = math.radians(elevation), math.radians(azimuth)
+    direction = [math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)]
+    warmth = _uniform(rng, (-0.15, 0.15))
+    colour = [1.0, 1.0 - abs(warmth) * 0.3, 1.0 - warmth]
+    ambient = _uniform(rng, (0.4, 0.8))
+    diffuse = _uniform(rng, (0.3, 0.7))
+    _, _, rgba, depth, seg = p.getCameraImage(
+        cam.width,
+        cam.height,
+        cam.view_matrix(pose),
+        cam.projection_matrix,
+        lightDirection=direction,
+        lightColor=colour,
+        lightAmbientCoeff=ambient,
+        lightDiffuseCoeff=diffuse,
+        lightSpecularCoeff=0.05,
+        shadow=0,
+        renderer=p.ER_TINY_RENDERER,
+        physicsClientId=env.world.client,
+    )
+    shape = (cam.height, cam.width)
+    rgb = np.asarray(rgba, dtype=np.uint8).reshape(*shape, 4)[:, :, :3].copy()
+    d = np.asarray(depth, dtype=np.float32).reshape(shape)
+    metres = FAR_M * NEAR_M / (FAR_M - (FAR_M - NEAR_M) * d)
+    sky = np.asarray(seg).reshape(shape) < 0
+    light = {
+        "sun_elevation_deg": round(elevation, 2),
+        "sun_azimuth_deg": round(azimuth, 2),
+        "light_ambient": round(ambient, 3),
+        "light_diffuse": round(diffuse, 3),
+    }
+    return rgb, metres, sky, light
+
+
+def _sky(rng: np.random.Generator, height: int, width: int) -> tuple[np.ndarray, list[int]]:
+    """A vertical sky gradient: a paler horizon under a bluer (or greyer) zenith."""
+    zenith = np.array(
+        [_uniform(rng, (60, 200)), _uniform(rng, (110, 220)), _uniform(rng, (170, 255))]
+    )
+    grey = _uniform(rng, (0.0, 1.0)) ** 3  # overcast now and then
+    zenith = zenith * (1 - grey) + zenith.mean() * grey
+    horizon = zenith + (255 - zenith) * _uniform(rng, (0.2, 0.7))
+    t = np.linspace(0.0, 1.0, height)[:, None, None]
+    column = zenith * (1 - t) + horizon * t
+    return np.broadcast_to(column, (height, width, 3)), [int(v) for v in zenith]
+
+
+def _motion_kernel(length: int, angle_deg: float) -> np.ndarray:
+    kernel = np.zeros((length, length), dtype=np.float32)
+    c = (length - 1) / 2.0
+    dx, dy = math.cos(math.radians(angle_deg)), math.sin(math.radians(angle_deg))
+    for s in np.linspace(-c, c, 2 * length):
+        kernel[int(np.rint(c + s * dy)), int(np.rint(c + s * dx))] = 1.0
+    return kernel / kernel.sum()
+
+
+def _postprocess(
+    rgb: np.ndarray,
+    metres: np.ndarray,
+    sky: np.ndarray,
+    rng: np.random.Generator,
+    cfg: DatasetConfig,
+) -> tuple[np.ndarray, dict[str, Any]]:
+    """Sky, exposure, haze, blur, noise and JPEG, in the order a camera sees them."""
+    h, w = sky.shape
+    img: np.ndarray = rgb.astype(np.float32)
+    gradient, zenith = _sky(rng, h, w)
+    img[sky] = gradient[sky]
+    meta: dict[str, Any] = {"sky_zenith_rgb": zenith}
+
+    fog = bool(rng.random() < cfg.fog_prob)
+    visibility = _uniform(rng, cfg.fog_visibility_m)
+    if fog:
+        density = 3.0 / visibility  # exp(-3) ~ 5 % of the light left at the visibility
+        amount = 1.0 - np.exp(-density * np.minimum(metres, FAR_M))[:, :, None]
+        fog_rgb = np.array([_uniform(rng, (170, 230))] * 3) + rng.uniform(-10, 10, 3)
+        img = img * (1.0 - amount) + fog_rgb * amount
+    meta["fog"] = fog
+    meta["fog_visibility_m"] = round(visibility, 1) if fog else None
+
+    night = bool(rng.random() < cfg.night_prob)
+    gain = _uniform(rng, cfg.night_gain if night else cfg.gain)
+    contrast = _uniform(rng, cfg.contrast)
+    gamma = _uniform(rng, cfg.gamma)
+    x = np.clip(img / 255.0, 0.0, 1.0)
+    x = np.clip((x - 0.5) * contrast + 0.5, 0.0, 1.0) ** gamma * gain
+    if night:
+        x = x * np.array([0.8, 0.9, 1.1])  # a bluish cast
+    img = x * 255.0
+    meta.update(
+        night=night, gain=round(gain, 3), contrast=round(contrast, 3), gamma=round(gamma, 3)
+    )
+
+    blur = bool(rng.random() < cfg.blur_prob)
+    length = _integer(rng, cfg.blur_px)
+    angle = _uniform(rng, (0.0, 180.0))
+    if blur:
+        img = cv2.filter2D(img.astype(np.float32), -1, _motion_kernel(length, angle))
+    meta["blur"] = blur
+    meta["blur_px"] = length if blur else 0
+    meta["blur_angle_deg"] = round(angle, 1) if blur else None
+
+    sigma = _uniform(rng, cfg.noise_sigma)
+    img = img + rng.normal(0.0, 1.0, img.shape) * sigma
+    meta["noise_sigma"] = round(sigma, 2)
+    out: np.ndarray = np.clip(np.rint(img), 0, 255).astype(np.uint8)
+
+    jpeg = bool(rng.random() < cfg.jpeg_prob)
+    quality = _integer(rng, cfg.jpeg_quality)
+    if jpeg:
+        ok, buf = cv2.imencode(".jpg", out, [cv2.IMWRITE_JPEG_QUALITY, quality])
+        decoded = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED) if ok else None
+        if decoded is None:
+            raise RuntimeError("JPEG round trip failed")
+        out = decoded
+    meta["jpeg_quality"] = quality if jpeg else None
+    return out, meta
+
+
+# ---- episodes ------------------------------------------------------------------------------
+
+
+def _new_episode(env: ChaseEnv, rng: np.random.Generator, cfg: DatasetConfig) -> dict[str, Any]:
+    """Reset ``env`` with a random spawn distance, altitude, buildings and colours."""
+    distance = _uniform(rng, cfg.distance_m)
+    altitude = _uniform(rng, cfg.altitude_m)
+    buildings = _integer(rng, cfg.buildings)
+    spawn = SpawnConfig(
+        min_distance_m=distance,
+        max_distance_m=distance,
+        min_altitude_m=altitude,
+        max_altitude_m=altitude,
+        max_bearing_deg=_uniform(rng, (0.0, 30.0)),
+    )
+    env.config = env.config.model_copy(update={"spawn": spawn, "buildings": buildings})
+    seed = int(rng.integers(2**31))
+    env.reset(seed=seed)
+    c = env.world.client
+    ground = [_uniform(rng, r) for r in ((0.2, 0.6), (0.25, 0.6), (0.15, 0.5))]
+    p.changeVisualShape(env.world.ground, -1, rgbaColor=[*ground, 1.0], physicsClientId=c)
+    for body in env.world.buildings:
+        tone = _uniform(rng, (0.3, 0.85))
+        tint = rng.uniform(-0.08, 0.08, 3)
+        rgba = [float(np.clip(tone + t, 0.0, 1.0)) for t in tint] + [1.0]
+        p.changeVisualShape(body, -1, rgbaColor=rgba, physicsClientId=c)
+    return {
+        "episode_seed": seed,
+        "spawn_distance_m": round(distance, 2),
+        "buildings": buildings,
+        "ground_rgb": [int(v * 255) for v in ground],
+    }
+
+
+def _make_envs(cfg: DatasetConfig) -> dict[tuple[int, int], ChaseEnv]:
+    return {
+        (w, h): ChaseEnv(
+            EnvConfig(camera=CameraConfig(width=w, height=h, hfov_deg=cfg.hfov_deg), seed=0)
+        )
+        for w, h in cfg.resolutions
+    }
+
+
+def _attitude_deg(env: ChaseEnv) -> tuple[float, float]:
+    r = env.chaser.read().rotation
+    roll = math.degrees(math.atan2(r[7], r[8]))
+    pitch = math.degrees(math.asin(max(-1.0, min(1.0, -r[6]))))
+    return round(roll, 2), round(pitch, 2)
+
+
+def _generate_split(
+    split: str,
+    count: int,
+    rng: np.random.Generator,
+    envs: dict[tuple[int, int], ChaseEnv],
+    cfg: DatasetConfig,
+) -> dict[str, int]:
+    out = cfg.out
+    images, labels = out / "images" / split, out / "labels" / split
+    images.mkdir(parents=True, exist_ok=True)
+    labels.mkdir(parents=True, exist_ok=True)
+    meta_path = out / "meta" / f"{split}.jsonl"
+    meta_path.parent.mkdir(parents=True, exist_ok=True)
+    resolutions = list(envs)
+    written = negatives = attempts = 0
+    # Drawn once per image, kept over skipped frames, so skips do not bias the share.
+    pending: bool | None = None
+    with meta_path.open("w") as meta_file:
+        while written < count:
+            res = resolutions[int(rng.integers(len(resolutions)))]
+            env = envs[res]
+            episode = _new_episode(env, rng, cfg)
+            for _ in range(cfg.frames_per_episode):
+                if written >= count:
+                    break
+                attempts += 1
+                if attempts > 100 * max(count, 1):
+                    raise RuntimeError(f"{split}: too few usable frames; widen the ranges")
+                if pending is None:
+                    pending = bool(rng.random() < cfg.negative_fraction)
+                want_negative = pending
+                info: dict[str, Any] = {}
+                for _ in range(_integer(rng, cfg.steps_between)):
+                    action = rng.uniform(-cfg.action_scale, cfg.action_scale, 4)
+                    _, _, terminated, truncated, info = env.step(action)
+                    if terminated or truncated:
+                        break
+                if env.needs_reset:
+                    break
+                box = env.true_box_px
+                distance = float(info["distance_m"])
+                hidden = False
+                if want_negative:
+                    reason = "occluded" if info["occluded"] else "out_of_view"
+                    if box is not None:
+                        # Park the intruder under the ground; the episode is spent after.
+                        pos = env.chaser.read().position
+                        p.resetBasePositionAndOrientation(
+                            env.intruder.body,
+                            (pos[0], pos[1], HIDDEN_Z_M),
+                            (0.0, 0.0, 0.0, 1.0),
+                            physicsClientId=env.world.client,
+                        )
+                        box, reason, hidden = None, "removed", True
+                else:
+                    if box is None or min(box[2] - box[0], box[3] - box[1]) < cfg.min_box_px:
+                        continue
+                    reason = None
+                rgb, metres, sky, light = _render(env, rng)
+                image, conditions = _postprocess(rgb, metres, sky, rng, cfg)
+                name = f"{written:06d}"
+                cv2.imwrite(str(images / f"{name}.png"), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
+                w, h = res
+                label = "" if box is None else yolo_line(box, w, h) + "\n"
+                (labels / f"{name}.txt").write_text(label)
+                roll, pitch = _attitude_deg(env)
+                record = {
+                    "image": f"images/{split}/{name}.png",
+                    "width": w,
+                    "height": h,
+                    "positive": box is not None,
+                    "negative_reason": reason,
+                    "box_px": None if box is None else [round(v, 3) for v in box],
+                    "distance_m": None if hidden else round(distance, 3),
+                    "scenario": env.scenario.value,
+                    "step": env.step_count,
+                    "chaser_roll_deg": roll,
+                    "chaser_pitch_deg": pitch,
+                    **episode,
+                    **light,
+                    **conditions,
+                }
+                meta_file.write(json.dumps(record, sort_keys=True) + "\n")
+                written += 1
+                negatives += box is None
+                pending = None
+                if hidden:
+                    break
+    return {"images": written, "negatives": negatives}
+
+
+def generate(config: DatasetConfig) -> dict[str, Any]:
+    """Write the dataset of ``config``; returns counts per split and the time taken."""
+    config.out.mkdir(parents=True, exist_ok=True)
+    envs = _make_envs(config)
+    start = time.perf_counter()
+    splits: dict[str, dict[str, int]] = {}
+    try:
+        for index, (split, count) in enumerate(config.counts().items()):
+            rng = np.random.default_rng([config.seed, index])
+            splits[split] = _generate_split(split, count, rng, envs, config)
+    finally:
+        for env in envs.values():
+            env.close()
+    elapsed = time.perf_counter() - start
+    (config.out / "data.yaml").write_text(data_yaml(config.out))
+    total = sum(s["images"] for s in splits.values())
+    return {
+        "out": str(config.out),
+        "seed": config.seed,
+        "splits": splits,
+        "seconds": round(elapsed, 3),
+        "images_per_s": round(total / elapsed, 2) if elapsed > 0 else None,
+    }
+
+
+def _resolution(text: str) -> tuple[int, int]:
+    w, _, h = text.lower().partition("x")
+    return int(w), int(h)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The flags of ``chaser detector dataset`` (and ``python -m detector_service.dataset``)."""
+    parser.add_argument("--out", type=Path, required=True, help="output folder")
+    parser.add_argument("--train", type=int, default=1000)
+    parser.add_argument("--val", type=int, default=200)
+    parser.add_argument("--test", type=int, default=200)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--resolutions",
+        default="320x240,160x120",
+        help="comma-separated WIDTHxHEIGHT, one drawn per episode",
+    )
+    parser.add_argument("--negative-fraction", type=float, default=0.1)
+
+
+def run(args: argparse.Namespace) -> int:
+    config = DatasetConfig(
+        out=args.out,
+        train=args.train,
+        val=args.val,
+        test=args.test,
+        seed=args.seed,
+        resolutions=[_resolution(r) for r in args.resolutions.split(",") if r],
+        negative_fraction=args.negative_fraction,
+    )
+    print(json.dumps(generate(config), indent=2))
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m detector_service.dataset", description=__doc__.split("\n")[0]
+    )
+    add_arguments(parser)
+    return run(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

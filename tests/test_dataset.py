@@ -1,0 +1,190 @@
+"""The detector's dataset: YOLO layout, labels that round-trip, seeded and varied."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import cv2
+import pytest
+from pydantic import ValidationError
+
+from detector_service.dataset import (
+    SPLITS,
+    DatasetConfig,
+    generate,
+    main,
+    read_yolo_labels,
+    yolo_line,
+)
+
+COUNTS = {"train": 14, "val": 4, "test": 4}
+
+
+def small_config(out: Path, seed: int = 3) -> DatasetConfig:
+    return DatasetConfig(
+        out=out,
+        seed=seed,
+        **COUNTS,
+        resolutions=[(160, 120), (320, 240)],
+        negative_fraction=0.3,
+        fog_prob=0.5,
+        night_prob=0.5,
+        blur_prob=0.5,
+        jpeg_prob=0.5,
+    )
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, Any]]:
+    out = tmp_path_factory.mktemp("ds")
+    return out, generate(small_config(out))
+
+
+def records(out: Path, split: str) -> list[dict[str, Any]]:
+    lines = (out / "meta" / f"{split}.jsonl").read_text().splitlines()
+    return [json.loads(line) for line in lines]
+
+
+def all_records(out: Path) -> list[dict[str, Any]]:
+    return [r for split in SPLITS for r in records(out, split)]
+
+
+def label_of(out: Path, record: dict[str, Any]) -> Path:
+    image = Path(record["image"])
+    return out / "labels" / image.parent.name / f"{image.stem}.txt"
+
+
+def test_layout_and_data_yaml(dataset: tuple[Path, dict[str, Any]]) -> None:
+    out, summary = dataset
+    for split in SPLITS:
+        images = sorted((out / "images" / split).glob("*.png"))
+        labels = sorted((out / "labels" / split).glob("*.txt"))
+        assert len(images) == len(labels) == COUNTS[split]
+        assert [i.stem for i in images] == [lb.stem for lb in labels]
+        assert len(records(out, split)) == COUNTS[split]
+        assert summary["splits"][split]["images"] == COUNTS[split]
+    text = (out / "data.yaml").read_text()
+    assert f"path: {out.resolve()}" in text
+    for split in SPLITS:
+        assert f"{split}: images/{split}\n" in text
+    assert "nc: 1\n" in text
+    assert "names: ['drone']\n" in text
+
+
+def test_labels_round_trip_to_oracle_boxes(dataset: tuple[Path, dict[str, Any]]) -> None:
+    out, _ = dataset
+    positives = [r for r in all_records(out) if r["positive"]]
+    assert positives
+    for r in positives:
+        (box,) = read_yolo_labels(label_of(out, r), r["width"], r["height"])
+        for got, want in zip(box, r["box_px"], strict=True):
+            assert abs(got - want) <= 1.0
+
+
+def test_yolo_line_round_trip_exactly(tmp_path: Path) -> None:
+    box = (12.25, 30.5, 47.75, 61.0)
+    line = yolo_line(box, 320, 240)
+    assert line.startswith("0 ")
+    (tmp_path / "x.txt").write_text(line + "\n\n")
+    (back,) = read_yolo_labels(tmp_path / "x.txt", 320, 240)
+    assert back == pytest.approx(box, abs=1e-3)
+
+
+def test_negatives_empty_positives_one_normalised_line(
+    dataset: tuple[Path, dict[str, Any]],
+) -> None:
+    out, _ = dataset
+    rs = all_records(out)
+    assert any(not r["positive"] for r in rs) and any(r["positive"] for r in rs)
+    for r in rs:
+        text = label_of(out, r).read_text()
+        if not r["positive"]:
+            assert text == ""
+            assert r["negative_reason"] in ("removed", "out_of_view", "occluded")
+            continue
+        lines = text.splitlines()
+        assert len(lines) == 1
+        cls, *values = lines[0].split()
+        assert cls == "0"
+        assert all(0.0 <= float(v) <= 1.0 for v in values)
+        assert r["distance_m"] > 0
+
+
+def test_images_decode_at_recorded_resolution(dataset: tuple[Path, dict[str, Any]]) -> None:
+    out, _ = dataset
+    sizes = set()
+    for r in all_records(out):
+        image = cv2.imread(str(out / r["image"]), cv2.IMREAD_COLOR)
+        assert image is not None
+        assert image.shape == (r["height"], r["width"], 3)
+        sizes.add((r["width"], r["height"]))
+    assert sizes == {(160, 120), (320, 240)}
+
+
+def test_conditions_vary(dataset: tuple[Path, dict[str, Any]]) -> None:
+    out, _ = dataset
+    rs = all_records(out)
+    for flag in ("fog", "night", "blur"):
+        assert {r[flag] for r in rs} == {True, False}, flag
+    assert len({r["jpeg_quality"] is None for r in rs}) == 2
+    assert len({tuple(r["ground_rgb"]) for r in rs}) > 3
+    assert len({r["chaser_roll_deg"] for r in rs}) > 3
+    distances = [r["distance_m"] for r in rs if r["positive"]]
+    assert max(distances) - min(distances) > 3.0
+
+
+def test_same_seed_same_labels_and_meta(
+    dataset: tuple[Path, dict[str, Any]], tmp_path: Path
+) -> None:
+    out, _ = dataset
+    again = tmp_path / "again"
+    generate(small_config(again))
+    for split in SPLITS:
+        meta = f"meta/{split}.jsonl"
+        assert (again / meta).read_bytes() == (out / meta).read_bytes()
+        for label in (out / "labels" / split).glob("*.txt"):
+            assert (again / "labels" / split / label.name).read_bytes() == label.read_bytes()
+
+
+def test_different_seed_differs(dataset: tuple[Path, dict[str, Any]], tmp_path: Path) -> None:
+    out, _ = dataset
+    other = tmp_path / "other"
+    generate(small_config(other, seed=4).model_copy(update={"val": 0, "test": 0}))
+    assert records(other, "train") != records(out, "train")
+
+
+def test_splits_use_distinct_episodes(dataset: tuple[Path, dict[str, Any]]) -> None:
+    out, _ = dataset
+    seeds = {split: {r["episode_seed"] for r in records(out, split)} for split in SPLITS}
+    assert not seeds["train"] & seeds["test"]
+    assert not seeds["train"] & seeds["val"]
+
+
+def test_bad_ranges_refused() -> None:
+    with pytest.raises(ValidationError):
+        DatasetConfig(distance_m=(30.0, 10.0))
+    with pytest.raises(ValidationError):
+        DatasetConfig(resolutions=[(8, 8)])
+    with pytest.raises(ValidationError):
+        DatasetConfig(negative_fraction=1.5)
+
+
+def test_main_entry_point(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "cli"
+    argv = ["--out", str(out), "--train", "2", "--val", "1", "--test", "1", "--seed", "5"]
+    assert main([*argv, "--resolutions", "160x120"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["splits"]["train"]["images"] == 2
+    assert len(list((out / "images" / "test").glob("*.png"))) == 1
+
+
+def test_chaser_command_writes_the_same_dataset(tmp_path: Path) -> None:
+    from chaser.cli import main as chaser_main
+
+    out = tmp_path / "ds"
+    argv = ["detector", "dataset", "--out", str(out), "--train", "2", "--val", "1"]
+    assert chaser_main([*argv, "--test", "1", "--resolutions", "320x240"]) == 0
+    assert (out / "data.yaml").exists()
+    assert len(list((out / "labels" / "train").glob("*.txt"))) == 2
