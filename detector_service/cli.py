@@ -1,4 +1,4 @@
-"""``chaser detector ...``: the detector's data (and, with issue 3, its training and service)."""
+"""``chaser detector ...``: the detector's data and training (the service is issue 3's rest)."""
 
 from __future__ import annotations
 
@@ -15,9 +15,20 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
 
     add_arguments(dataset)
     dataset.set_defaults(func=_dataset)
+    train = sub.add_parser("train", help="train the CenterNet-style detector on such a dataset")
+    from detector_service.train import add_arguments as add_train_arguments
+
+    add_train_arguments(train)
+    train.set_defaults(func=_train)
 
 
 def _dataset(args: argparse.Namespace) -> int:
     from detector_service.dataset import run
+
+    return run(args)
+
+
+def _train(args: argparse.Namespace) -> int:
+    from detector_service.train import run
 
     return run(args)

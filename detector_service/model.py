@@ -1,0 +1,253 @@
+"""A compact single-class drone detector: a small CNN with a CenterNet-style head.
+
+Why this shape: the intruder is one small object (a few to ~50 px), so anchors and
+multi-class machinery buy nothing. A fully-convolutional backbone down to stride 16
+(for context) merged back to a stride-4 map predicts, per output cell,
+
+* channel 0: the logit of "a box centre is in this cell" (a heatmap),
+* channels 1-2: ``log(w), log(h)`` of the box in input pixels,
+* channels 3-4: the sub-cell offset of the centre, in cells (0..1 when trained).
+
+Decoding keeps the cells that are local maxima of the heatmap (a 3x3 max-pool is the
+whole NMS) above a threshold. Any input size works: the model pads to a multiple of
+16 on the right and bottom and crops its output back to ``ceil(H/4) x ceil(W/4)``.
+Input is RGB, uint8 values (0..255), NCHW; normalisation happens inside the model so
+callers never have to know it.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from torch import nn
+
+WEIGHTS_FORMAT = "chaser-detector/1"
+PAD_MULTIPLE = 16
+"""The backbone's deepest stride: inputs are padded to a multiple of it."""
+PRIOR = 0.01
+"""Initial heatmap probability (the focal-loss paper's prior): stable early training."""
+
+
+class DetectorError(Exception):
+    """Base of the detector's errors."""
+
+
+class WeightsError(DetectorError):
+    """A weights file that is missing, unreadable or of another format."""
+
+
+class ImageError(DetectorError):
+    """An image the detector cannot take (wrong shape or dtype)."""
+
+
+class DetectorConfig(BaseModel):
+    """The architecture and the decoding defaults; saved inside every weights file."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    channels: tuple[int, int, int, int] = Field(
+        (16, 32, 64, 96), description="widths at strides 2, 4, 8 and 16"
+    )
+    head_channels: int = Field(48, ge=8, description="width of the stride-4 head")
+    stride: Literal[4] = Field(4, description="output stride (fixed by the architecture)")
+    train_size: tuple[int, int] = Field(
+        (320, 240), description="(width, height) the model is trained and benchmarked at"
+    )
+    threshold: float = Field(0.3, gt=0.0, lt=1.0, description="default confidence threshold")
+    top_k: int = Field(10, ge=1, description="most detections decoded per image")
+
+
+@dataclass(frozen=True, slots=True)
+class Detection:
+    """One box in input-image pixels, with its heatmap confidence."""
+
+    x_low: float
+    y_low: float
+    x_high: float
+    y_high: float
+    confidence: float
+
+    def box(self) -> tuple[float, float, float, float]:
+        return (self.x_low, self.y_low, self.x_high, self.y_high)
+
+
+def _conv(c_in: int, c_out: int, stride: int = 1) -> nn.Sequential:
+    return nn.Sequential(
+        nn.Conv2d(c_in, c_out, 3, stride=stride, padding=1, bias=False),
+        nn.BatchNorm2d(c_out),
+        nn.ReLU(inplace=True),
+    )
+
+
+class CenterNet(nn.Module):
+    """Backbone (strides 2-16), a top-down merge to stride 4 and the 5-channel head."""
+
+    def __init__(self, config: DetectorConfig | None = None) -> None:
+        super().__init__()
+        self.config = config or DetectorConfig()
+        c2, c4, c8, c16 = self.config.channels
+        h = self.config.head_channels
+        self.stage2 = nn.Sequential(_conv(3, c2, 2), _conv(c2, c2))
+        self.stage4 = nn.Sequential(_conv(c2, c4, 2), _conv(c4, c4))
+        self.stage8 = nn.Sequential(_conv(c4, c8, 2), _conv(c8, c8))
+        self.stage16 = nn.Sequential(_conv(c8, c16, 2), _conv(c16, c16))
+        self.lat16 = nn.Conv2d(c16, h, 1)
+        self.lat8 = nn.Conv2d(c8, h, 1)
+        self.lat4 = nn.Conv2d(c4, h, 1)
+        self.neck = _conv(h, h)
+        self.heat = nn.Conv2d(h, 1, 1)
+        self.regress = nn.Conv2d(h, 4, 1)
+        heat_bias, regress_bias = self.heat.bias, self.regress.bias
+        assert heat_bias is not None and regress_bias is not None  # nn.Conv2d(bias=True)
+        nn.init.zeros_(self.regress.weight)
+        with torch.no_grad():
+            heat_bias.fill_(-math.log((1 - PRIOR) / PRIOR))
+            regress_bias[:2] = math.log(8.0)  # a typical box size, in pixels
+            regress_bias[2:] = 0.5  # the cell centre
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        """``(N, 3, H, W)`` RGB in 0..255 (any dtype) → ``(N, 5, ceil(H/4), ceil(W/4))``."""
+        if images.ndim != 4 or images.shape[1] != 3:
+            raise ImageError(f"expected (N, 3, H, W) RGB, got {tuple(images.shape)}")
+        height, width = images.shape[2], images.shape[3]
+        x = images.float() * (1.0 / 127.5) - 1.0
+        pad_h, pad_w = -height % PAD_MULTIPLE, -width % PAD_MULTIPLE
+        if pad_h or pad_w:
+            x = F.pad(x, (0, pad_w, 0, pad_h))  # 0 is mid-grey after normalising
+        f4 = self.stage4(self.stage2(x))
+        f8 = self.stage8(f4)
+        f16 = self.stage16(f8)
+        top = F.interpolate(self.lat16(f16), scale_factor=2.0, mode="nearest") + self.lat8(f8)
+        top = F.interpolate(top, scale_factor=2.0, mode="nearest") + self.lat4(f4)
+        y = self.neck(top)
+        out = torch.cat([self.heat(y), self.regress(y)], dim=1)
+        stride = self.config.stride
+        return out[:, :, : -(-height // stride), : -(-width // stride)]
+
+
+def count_parameters(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters())
+
+
+def decode(
+    outputs: torch.Tensor, threshold: float, top_k: int = 10, stride: int = 4
+) -> list[list[Detection]]:
+    """Boxes of raw model outputs, per image, best first.
+
+    A cell counts when its heatmap is the maximum of its 3x3 neighbourhood (so one
+    object gives one box without IoU-based NMS) and its confidence reaches ``threshold``.
+    """
+    if outputs.ndim != 4 or outputs.shape[1] != 5:
+        raise ValueError(f"expected (N, 5, h, w) outputs, got {tuple(outputs.shape)}")
+    heat = torch.sigmoid(outputs[:, 0:1].float())
+    peaks = heat * (F.max_pool2d(heat, 3, stride=1, padding=1) == heat)
+    n, w = heat.shape[0], heat.shape[3]
+    flat = peaks.reshape(n, -1)
+    k = min(top_k, flat.shape[1])
+    scores, indices = flat.topk(k, dim=1)
+    result: list[list[Detection]] = []
+    regress = outputs[:, 1:5].float().reshape(n, 4, -1)
+    for i in range(n):
+        keep = scores[i] >= threshold
+        idx = indices[i][keep]
+        conf = scores[i][keep]
+        if idx.numel() == 0:
+            result.append([])
+            continue
+        r = regress[i][:, idx]
+        ys = torch.div(idx, w, rounding_mode="floor").float()
+        xs = (idx % w).float()
+        cx = (xs + r[2]) * stride
+        cy = (ys + r[3]) * stride
+        bw, bh = torch.exp(r[0].clamp(max=8.0)), torch.exp(r[1].clamp(max=8.0))
+        boxes = torch.stack([cx - bw / 2, cy - bh / 2, cx + bw / 2, cy + bh / 2], dim=1)
+        result.append(
+            [
+                Detection(box[0], box[1], box[2], box[3], confidence=c)
+                for box, c in zip(boxes.tolist(), conf.tolist(), strict=True)
+            ]
+        )
+    return result
+
+
+# ---- weights files ---------------------------------------------------------------------------
+
+
+def save_weights(path: Path | str, model: CenterNet, extra: dict[str, Any] | None = None) -> None:
+    """Config + state_dict in one file, written atomically (tmp file, then rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    payload = {
+        "format": WEIGHTS_FORMAT,
+        "config": model.config.model_dump(mode="json"),
+        "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+        "extra": extra or {},
+    }
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    torch.save(payload, tmp)
+    os.replace(tmp, path)
+
+
+def load_weights(path: Path | str) -> CenterNet:
+    """The model of a weights file, in eval mode; safe to load (``weights_only=True``)."""
+    path = Path(path)
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except FileNotFoundError as exc:
+        raise WeightsError(f"{path}: no such weights file") from exc
+    except Exception as exc:  # torch raises several types for a corrupt or foreign file
+        raise WeightsError(f"{path}: not a readable weights file ({exc})") from exc
+    if not isinstance(payload, dict) or payload.get("format") != WEIGHTS_FORMAT:
+        raise WeightsError(f"{path}: not a {WEIGHTS_FORMAT} weights file")
+    try:
+        config = DetectorConfig.model_validate(payload["config"])
+        model = CenterNet(config)
+        model.load_state_dict(payload["state_dict"])
+    except (ValidationError, RuntimeError, KeyError) as exc:
+        raise WeightsError(f"{path}: weights do not match the model ({exc})") from exc
+    return model.eval()
+
+
+class Detector:
+    """Inference on numpy frames: ``detect(image_rgb)`` → boxes in that image's pixels.
+
+    Runs under ``torch.inference_mode`` and never touches the thread count: a service
+    sets ``torch.set_num_threads(1)`` per worker process itself.
+    """
+
+    def __init__(self, model: CenterNet) -> None:
+        self.model = model.eval()
+        self.config = model.config
+
+    @classmethod
+    def from_file(cls, path: Path | str) -> Detector:
+        return cls(load_weights(path))
+
+    def detect(self, image_rgb: np.ndarray, threshold: float | None = None) -> list[Detection]:
+        return self.detect_batch([image_rgb], threshold)[0]
+
+    def detect_batch(
+        self, images_rgb: list[np.ndarray], threshold: float | None = None
+    ) -> list[list[Detection]]:
+        """Frames of one size (H, W, 3) uint8, as one batch."""
+        if not images_rgb:
+            return []
+        shape = images_rgb[0].shape
+        for img in images_rgb:
+            if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
+                raise ImageError(f"expected (H, W, 3) uint8 RGB, got {img.shape} {img.dtype}")
+            if img.shape != shape:
+                raise ImageError("all frames of a batch must have the same size")
+        batch = torch.from_numpy(np.stack(images_rgb)).permute(0, 3, 1, 2)
+        with torch.inference_mode():
+            out = self.model(batch)
+        t = self.config.threshold if threshold is None else threshold
+        return decode(out, t, self.config.top_k, self.config.stride)

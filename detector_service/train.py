@@ -1,0 +1,496 @@
+"""Training and evaluation of the CenterNet-style detector on a YOLO-layout dataset.
+
+Why native sizes: the dataset mixes 320x240 and 160x120 frames, and the service sees
+both. The model is fully convolutional, so training batches each hold frames of one
+resolution (``ResolutionBatchSampler``) and every frame is seen at the scale it will
+be seen at in deployment: no letterbox, no resampling, no box rescaling.
+
+Targets follow CenterNet: a Gaussian peak (1.0 at the centre cell, radius from the
+box size) in a 1-channel heatmap trained with the penalty-reduced focal loss, and
+``log(w), log(h)`` plus the sub-cell offset trained with L1 at the centre cell only.
+
+``python -m detector_service.train --data DIR --out FILE [--epochs N ...]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+import torch.nn.functional as F
+from pydantic import BaseModel, ConfigDict, Field
+from torch.utils.data import DataLoader, Dataset, Sampler
+
+from detector_service.dataset import read_yolo_labels
+from detector_service.model import (
+    CenterNet,
+    Detection,
+    Detector,
+    DetectorConfig,
+    DetectorError,
+    count_parameters,
+    load_weights,
+    save_weights,
+)
+
+Box = tuple[float, float, float, float]
+DISTANCE_BUCKETS: tuple[tuple[str, float, float], ...] = (
+    ("0-10m", 0.0, 10.0),
+    ("10-20m", 10.0, 20.0),
+    ("20-40m", 20.0, math.inf),  # the dataset spawns up to 40 m; farther drift folds in
+)
+IOU_HIT = 0.5
+"""SPEC §2: a frame counts as detected when the best box overlaps the truth this much."""
+
+
+class DatasetError(DetectorError):
+    """A dataset folder without the YOLO layout and meta this module reads."""
+
+
+class TrainDetectorConfig(BaseModel):
+    """One training run; everything that decides the weights, so a run can be repeated."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    data: Path = Field(Path("data/detector"), description="dataset folder (YOLO layout)")
+    out: Path = Field(Path("detector_service/weights/detector.pt"), description="weights")
+    epochs: int = Field(30, ge=1)
+    batch: int = Field(32, ge=1)
+    lr: float = Field(3e-3, gt=0.0, description="AdamW peak learning rate (cosine decay)")
+    weight_decay: float = Field(1e-4, ge=0.0)
+    seed: int = Field(0, ge=0)
+    threads: int = Field(2, ge=1, description="torch intra-op threads")
+    max_minutes: float = Field(50.0, gt=0.0, description="stop (and save) after this long")
+    max_steps: int | None = Field(None, ge=1, description="stop after this many steps")
+    size_weight: float = Field(1.0, ge=0.0, description="L1 weight of the log-size loss")
+    offset_weight: float = Field(1.0, ge=0.0, description="L1 weight of the offset loss")
+    flip_prob: float = Field(0.5, ge=0.0, le=1.0)
+    brightness: tuple[float, float] = Field((0.7, 1.3), description="random gain range")
+    evaluate_val: bool = Field(True, description="evaluate the val split after training")
+    model: DetectorConfig = Field(default_factory=DetectorConfig)
+
+
+# ---- targets ------------------------------------------------------------------------------
+
+
+def gaussian_radius(width: float, height: float, min_overlap: float = 0.7) -> float:
+    """CenterNet's radius: a centre this far off still gives IoU >= ``min_overlap``."""
+    a1, b1 = 1.0, height + width
+    c1 = width * height * (1 - min_overlap) / (1 + min_overlap)
+    r1 = (b1 + math.sqrt(b1**2 - 4 * a1 * c1)) / 2
+    a2, b2 = 4.0, 2 * (height + width)
+    c2 = (1 - min_overlap) * width * height
+    r2 = (b2 + math.sqrt(b2**2 - 4 * a2 * c2)) / 2
+    a3, b3 = 4 * min_overlap, -2 * min_overlap * (height + width)
+    c3 = (min_overlap - 1) * width * height
+    r3 = (b3 + math.sqrt(b3**2 - 4 * a3 * c3)) / 2
+    return min(r1, r2, r3)
+
+
+def make_targets(
+    boxes: Sequence[Box], width: int, height: int, stride: int = 4
+) -> dict[str, torch.Tensor]:
+    """Heatmap ``(1,h,w)``, log-size and offset ``(2,h,w)`` and centre mask ``(1,h,w)``."""
+    h, w = -(-height // stride), -(-width // stride)
+    heat = np.zeros((h, w), dtype=np.float32)
+    size = np.zeros((2, h, w), dtype=np.float32)
+    offset = np.zeros((2, h, w), dtype=np.float32)
+    mask = np.zeros((h, w), dtype=np.float32)
+    ys, xs = np.mgrid[0:h, 0:w]
+    for x0, y0, x1, y1 in boxes:
+        bw, bh = max(x1 - x0, 1.0), max(y1 - y0, 1.0)
+        cx, cy = (x0 + x1) / 2.0 / stride, (y0 + y1) / 2.0 / stride
+        ix, iy = min(max(int(cx), 0), w - 1), min(max(int(cy), 0), h - 1)
+        radius = max(0, int(gaussian_radius(bw / stride, bh / stride)))
+        sigma = (2 * radius + 1) / 6.0
+        g = np.exp(-((xs - ix) ** 2 + (ys - iy) ** 2) / (2 * sigma**2)).astype(np.float32)
+        np.maximum(heat, g, out=heat)
+        heat[iy, ix] = 1.0
+        size[:, iy, ix] = (math.log(bw), math.log(bh))
+        offset[:, iy, ix] = (cx - ix, cy - iy)
+        mask[iy, ix] = 1.0
+    return {
+        "heatmap": torch.from_numpy(heat[None]),
+        "size": torch.from_numpy(size),
+        "offset": torch.from_numpy(offset),
+        "mask": torch.from_numpy(mask[None]),
+    }
+
+
+def detection_loss(
+    outputs: torch.Tensor,
+    targets: dict[str, torch.Tensor],
+    size_weight: float = 1.0,
+    offset_weight: float = 1.0,
+) -> dict[str, torch.Tensor]:
+    """Penalty-reduced focal loss (alpha 2, beta 4) + L1 at centres, per positive."""
+    pred = torch.sigmoid(outputs[:, 0:1]).clamp(1e-4, 1 - 1e-4)
+    gt = targets["heatmap"]
+    pos = gt.eq(1.0).float()
+    neg_weight = (1 - gt) ** 4
+    pos_loss = torch.log(pred) * (1 - pred) ** 2 * pos
+    neg_loss = torch.log(1 - pred) * pred**2 * neg_weight * (1 - pos)
+    n_pos = pos.sum().clamp(min=1.0)
+    heat = -(pos_loss.sum() + neg_loss.sum()) / n_pos
+    mask = targets["mask"]
+    n_mask = mask.sum().clamp(min=1.0)
+    size = (F.l1_loss(outputs[:, 1:3], targets["size"], reduction="none") * mask).sum() / n_mask
+    off = (F.l1_loss(outputs[:, 3:5], targets["offset"], reduction="none") * mask).sum() / n_mask
+    total = heat + size_weight * size + offset_weight * off
+    return {"loss": total, "heatmap": heat, "size": size, "offset": off}
+
+
+# ---- data ---------------------------------------------------------------------------------
+
+
+def read_meta(root: Path, split: str) -> list[dict[str, Any]]:
+    path = root / "meta" / f"{split}.jsonl"
+    if not path.is_file():
+        raise DatasetError(f"{path}: missing (not a dataset written by detector_service)")
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def read_rgb(path: Path) -> np.ndarray:
+    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise DatasetError(f"{path}: unreadable image")
+    rgb: np.ndarray = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    return rgb
+
+
+class YoloDataset(Dataset[dict[str, torch.Tensor]]):
+    """One split of the YOLO layout at native resolution, with targets for the loss.
+
+    Augmentation (when ``augment``): horizontal flip (boxes mirrored) and a random
+    brightness gain, drawn from the dataset's own seeded generator.
+    """
+
+    def __init__(
+        self,
+        root: Path | str,
+        split: str,
+        stride: int = 4,
+        augment: bool = False,
+        flip_prob: float = 0.5,
+        brightness: tuple[float, float] = (0.7, 1.3),
+        seed: int = 0,
+    ) -> None:
+        self.root = Path(root)
+        self.split = split
+        self.records = read_meta(self.root, split)
+        self.stride = stride
+        self.augment = augment
+        self.flip_prob = flip_prob
+        self.brightness = brightness
+        self.rng = np.random.default_rng(seed)
+
+    def __len__(self) -> int:
+        return len(self.records)
+
+    def resolution(self, index: int) -> tuple[int, int]:
+        r = self.records[index]
+        return int(r["width"]), int(r["height"])
+
+    def boxes(self, index: int) -> list[Box]:
+        width, height = self.resolution(index)
+        stem = Path(self.records[index]["image"]).stem
+        label = self.root / "labels" / self.split / f"{stem}.txt"
+        return [tuple(b) for b in read_yolo_labels(label, width, height)]  # type: ignore[misc]
+
+    def image(self, index: int) -> np.ndarray:
+        return read_rgb(self.root / self.records[index]["image"])
+
+    def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
+        img, boxes = self.image(index), self.boxes(index)
+        height, width = img.shape[:2]
+        if self.augment:
+            if self.rng.random() < self.flip_prob:
+                img = img[:, ::-1]
+                boxes = [(width - x1, y0, width - x0, y1) for x0, y0, x1, y1 in boxes]
+            gain = float(self.rng.uniform(*self.brightness))
+            img = np.clip(img.astype(np.float32) * gain, 0, 255).astype(np.uint8)
+        image = torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1)
+        return {"image": image, **make_targets(boxes, width, height, self.stride)}
+
+
+class ResolutionBatchSampler(Sampler[list[int]]):
+    """Shuffled batches that each hold frames of a single resolution."""
+
+    def __init__(self, dataset: YoloDataset, batch_size: int, seed: int = 0) -> None:
+        self.groups: dict[tuple[int, int], list[int]] = {}
+        for i in range(len(dataset)):
+            self.groups.setdefault(dataset.resolution(i), []).append(i)
+        self.batch_size = batch_size
+        self.rng = np.random.default_rng(seed)
+
+    def _batches(self, shuffle: bool) -> list[list[int]]:
+        batches: list[list[int]] = []
+        for indices in self.groups.values():
+            order = list(self.rng.permutation(indices)) if shuffle else list(indices)
+            batches += [
+                [int(i) for i in order[k : k + self.batch_size]]
+                for k in range(0, len(order), self.batch_size)
+            ]
+        return batches
+
+    def __iter__(self) -> Iterator[list[int]]:
+        batches = self._batches(shuffle=True)
+        for b in self.rng.permutation(len(batches)):
+            yield batches[int(b)]
+
+    def __len__(self) -> int:
+        return sum(-(-len(g) // self.batch_size) for g in self.groups.values())
+
+
+# ---- training -----------------------------------------------------------------------------
+
+
+def train(config: TrainDetectorConfig) -> dict[str, Any]:
+    """Train, save the weights atomically to ``config.out``, and return a summary."""
+    torch.manual_seed(config.seed)
+    torch.set_num_threads(config.threads)
+    model = CenterNet(config.model)
+    dataset = YoloDataset(
+        config.data,
+        "train",
+        stride=config.model.stride,
+        augment=True,
+        flip_prob=config.flip_prob,
+        brightness=config.brightness,
+        seed=config.seed,
+    )
+    if len(dataset) == 0:
+        raise DatasetError(f"{config.data}: the train split is empty")
+    sampler = ResolutionBatchSampler(dataset, config.batch, seed=config.seed)
+    loader = DataLoader(dataset, batch_sampler=sampler, num_workers=0)
+    total_steps = config.epochs * len(sampler)
+    if config.max_steps is not None:
+        total_steps = min(total_steps, config.max_steps)
+    optimiser = torch.optim.AdamW(
+        model.parameters(), lr=config.lr, weight_decay=config.weight_decay
+    )
+    scheduler = torch.optim.lr_scheduler.OneCycleLR(
+        optimiser, max_lr=config.lr, total_steps=max(total_steps, 2), pct_start=0.1
+    )
+    start = time.perf_counter()
+    deadline = start + config.max_minutes * 60.0
+    steps = images = 0
+    epoch_losses: list[float] = []
+    step_losses: list[float] = []
+    stopped = "epochs"
+    model.train()
+    for _ in range(config.epochs):
+        running, batches = 0.0, 0
+        for batch in loader:
+            outputs = model(batch["image"])
+            losses = detection_loss(outputs, batch, config.size_weight, config.offset_weight)
+            optimiser.zero_grad(set_to_none=True)
+            losses["loss"].backward()
+            optimiser.step()
+            if steps < total_steps - 1:
+                scheduler.step()
+            value = float(losses["loss"].detach())
+            step_losses.append(value)
+            running += value
+            batches += 1
+            steps += 1
+            images += int(batch["image"].shape[0])
+            if steps >= total_steps:
+                stopped = "max_steps"
+                break
+            if time.perf_counter() > deadline:
+                stopped = "max_minutes"
+                break
+        epoch_losses.append(running / max(batches, 1))
+        if stopped != "epochs":
+            break
+    seconds = time.perf_counter() - start
+    model.eval()
+    summary: dict[str, Any] = {
+        "out": str(config.out),
+        "seed": config.seed,
+        "parameters": count_parameters(model),
+        "epochs": len(epoch_losses),
+        "steps": steps,
+        "stopped_by": stopped,
+        "seconds": round(seconds, 2),
+        "images_per_s": round(images / seconds, 1) if seconds > 0 else None,
+        "epoch_losses": [round(v, 5) for v in epoch_losses],
+        "step_losses": [round(v, 5) for v in step_losses],
+    }
+    save_weights(config.out, model, extra={"train": config.model_dump(mode="json")})
+    if config.evaluate_val and (config.data / "meta" / "val.jsonl").is_file():
+        summary["val"] = evaluate(config.out, config.data, "val")
+    return summary
+
+
+# ---- evaluation ---------------------------------------------------------------------------
+
+
+def iou(a: Box, b: Box) -> float:
+    ix = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
+    iy = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
+    inter = ix * iy
+    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
+    return inter / union if union > 0 else 0.0
+
+
+def _ratio(num: float, den: float) -> float | None:
+    return num / den if den > 0 else None
+
+
+class _Tally:
+    """Counts for one group of frames."""
+
+    def __init__(self) -> None:
+        self.frames = self.visible = self.hits = 0
+        self.tp = self.fp = self.fn = 0
+        self.iou_sum = 0.0
+
+    def add(self, truths: list[Box], dets: list[Detection]) -> None:
+        self.frames += 1
+        # Greedy matching, best confidence first (dets arrive sorted), for P/R.
+        unmatched = list(truths)
+        for d in dets:
+            scores = [iou(d.box(), t) for t in unmatched]
+            if scores and max(scores) >= IOU_HIT:
+                unmatched.pop(int(np.argmax(scores)))
+                self.tp += 1
+            else:
+                self.fp += 1
+        self.fn += len(unmatched)
+        if truths:
+            # The env takes the best box: the rate and IoU judge the top detection.
+            self.visible += 1
+            best = max((iou(dets[0].box(), t) for t in truths), default=0.0) if dets else 0.0
+            self.iou_sum += best
+            self.hits += best >= IOU_HIT
+
+    def result(self) -> dict[str, Any]:
+        return {
+            "frames": self.frames,
+            "visible_frames": self.visible,
+            "precision": _ratio(self.tp, self.tp + self.fp),
+            "recall": _ratio(self.tp, self.tp + self.fn),
+            "mean_iou": _ratio(self.iou_sum, self.visible),
+            "detection_rate": _ratio(self.hits, self.visible),
+        }
+
+
+def _bucket(distance: float | None) -> str | None:
+    if distance is None:
+        return None
+    for name, lo, hi in DISTANCE_BUCKETS:
+        if lo <= distance < hi:
+            return name
+    return None
+
+
+def evaluate(
+    weights: Path | str,
+    dataset_dir: Path | str,
+    split: str = "test",
+    threshold: float | None = None,
+    threads: int | None = None,
+) -> dict[str, Any]:
+    """Precision, recall, mean IoU and detection rate on one split, with breakdowns.
+
+    * precision / recall: every detection above the threshold, greedily matched at
+      IoU >= 0.5 (a split with no detections has precision ``None``);
+    * mean_iou / detection_rate: over frames where the intruder is visible, the IoU of
+      the most confident box (0 when none) and the share with IoU >= 0.5 (SPEC §2);
+    * ``by_distance`` (0-10, 10-20, 20-40 m) and ``by_condition`` (fog / clear,
+      night / day), each with the same keys; ``negative_false_alarm_rate`` is the
+      share of empty frames with any box.
+    """
+    if threads is not None:
+        torch.set_num_threads(threads)
+    root = Path(dataset_dir)
+    data = YoloDataset(root, split)
+    detector = Detector(load_weights(weights))
+    overall = _Tally()
+    by_distance = {name: _Tally() for name, _, _ in DISTANCE_BUCKETS}
+    by_condition = {name: _Tally() for name in ("fog", "clear", "night", "day")}
+    negatives = false_alarms = 0
+    start = time.perf_counter()
+    for i, record in enumerate(data.records):
+        truths = data.boxes(i)
+        dets = detector.detect(data.image(i), threshold)
+        overall.add(truths, dets)
+        bucket = _bucket(record.get("distance_m")) if truths else None
+        if bucket is not None:
+            by_distance[bucket].add(truths, dets)
+        by_condition["fog" if record.get("fog") else "clear"].add(truths, dets)
+        by_condition["night" if record.get("night") else "day"].add(truths, dets)
+        if not truths:
+            negatives += 1
+            false_alarms += bool(dets)
+    seconds = time.perf_counter() - start
+    return {
+        "split": split,
+        "threshold": detector.config.threshold if threshold is None else threshold,
+        **overall.result(),
+        "negative_frames": negatives,
+        "negative_false_alarm_rate": _ratio(false_alarms, negatives),
+        "by_distance": {k: v.result() for k, v in by_distance.items()},
+        "by_condition": {k: v.result() for k, v in by_condition.items()},
+        "ms_per_frame": round(1000 * seconds / max(len(data), 1), 3),
+    }
+
+
+# ---- command line -------------------------------------------------------------------------
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The flags of ``chaser detector train`` (and ``python -m detector_service.train``)."""
+    d = TrainDetectorConfig()
+    parser.add_argument("--data", type=Path, required=True, help="dataset folder")
+    parser.add_argument("--out", type=Path, required=True, help="weights file to write")
+    parser.add_argument("--epochs", type=int, default=d.epochs)
+    parser.add_argument("--batch", type=int, default=d.batch)
+    parser.add_argument("--lr", type=float, default=d.lr)
+    parser.add_argument("--seed", type=int, default=d.seed)
+    parser.add_argument("--threads", type=int, default=d.threads)
+    parser.add_argument("--max-minutes", type=float, default=d.max_minutes)
+    parser.add_argument("--max-steps", type=int, default=None)
+    parser.add_argument("--eval-split", default="test", help="split evaluated after training")
+
+
+def run(args: argparse.Namespace) -> int:
+    config = TrainDetectorConfig(
+        data=args.data,
+        out=args.out,
+        epochs=args.epochs,
+        batch=args.batch,
+        lr=args.lr,
+        seed=args.seed,
+        threads=args.threads,
+        max_minutes=args.max_minutes,
+        max_steps=args.max_steps,
+    )
+    summary = train(config)
+    summary.pop("step_losses")
+    if (config.data / "meta" / f"{args.eval_split}.jsonl").is_file():
+        summary[args.eval_split] = evaluate(config.out, config.data, args.eval_split)
+    print(json.dumps(summary, indent=2))
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m detector_service.train", description=__doc__.split("\n")[0]
+    )
+    add_arguments(parser)
+    return run(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

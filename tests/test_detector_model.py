@@ -1,0 +1,143 @@
+"""The detector model, its targets and loss, save/load, and a tiny train + evaluate."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from detector_service.dataset import DatasetConfig, generate
+from detector_service.model import (
+    CenterNet,
+    Detector,
+    DetectorConfig,
+    ImageError,
+    WeightsError,
+    count_parameters,
+    decode,
+    load_weights,
+    save_weights,
+)
+from detector_service.train import (
+    TrainDetectorConfig,
+    YoloDataset,
+    evaluate,
+    make_targets,
+    train,
+)
+
+
+@pytest.fixture(scope="module")
+def tiny_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("det") / "data"
+    generate(
+        DatasetConfig(
+            out=out, train=8, val=2, test=4, resolutions=[(320, 240)], negative_fraction=0.0
+        )
+    )
+    return out
+
+
+def test_decode_hand_made_heatmap() -> None:
+    out = torch.zeros(1, 5, 30, 40)
+    out[0, 0] = -10.0
+    out[0, 0, 10, 20] = 5.0  # a peak at cell (x 20, y 10)
+    out[0, 0, 10, 21] = 2.0  # a neighbour: suppressed by the local-max NMS
+    out[0, 1, 10, 20] = math.log(12.0)
+    out[0, 2, 10, 20] = math.log(6.0)
+    out[0, 3, 10, 20] = 0.25
+    out[0, 4, 10, 20] = 0.75
+    (dets,) = decode(out, threshold=0.5, top_k=5, stride=4)
+    assert len(dets) == 1
+    d = dets[0]
+    cx, cy = (20 + 0.25) * 4, (10 + 0.75) * 4
+    assert d.box() == pytest.approx((cx - 6, cy - 3, cx + 6, cy + 3), abs=1e-4)
+    assert d.confidence == pytest.approx(1 / (1 + math.exp(-5.0)), abs=1e-6)
+    assert decode(out, threshold=0.999, top_k=5) == [[]]
+
+
+@pytest.mark.parametrize(("height", "width"), [(240, 320), (120, 160)])
+def test_output_shapes(height: int, width: int) -> None:
+    model = CenterNet().eval()
+    x = torch.randint(0, 256, (2, 3, height, width), dtype=torch.uint8)
+    with torch.no_grad():
+        out = model(x)
+    assert out.shape == (2, 5, height // 4, width // 4)
+    assert count_parameters(model) < 400_000
+
+
+def test_save_load_round_trip(tmp_path: Path) -> None:
+    torch.manual_seed(1)
+    model = CenterNet(DetectorConfig(threshold=0.2)).eval()
+    path = tmp_path / "w.pt"
+    save_weights(path, model)
+    loaded = load_weights(path)
+    assert loaded.config == model.config
+    x = torch.randint(0, 256, (1, 3, 120, 160), dtype=torch.uint8)
+    with torch.no_grad():
+        assert torch.equal(model(x), loaded(x))
+    assert path.stat().st_size < 2_000_000
+    (tmp_path / "bad.pt").write_bytes(b"not a weights file")
+    with pytest.raises(WeightsError):
+        load_weights(tmp_path / "bad.pt")
+    with pytest.raises(WeightsError):
+        load_weights(tmp_path / "missing.pt")
+
+
+def test_detector_rejects_bad_images() -> None:
+    detector = Detector(CenterNet())
+    with pytest.raises(ImageError):
+        detector.detect(np.zeros((120, 160), dtype=np.uint8))
+    assert isinstance(detector.detect(np.zeros((120, 160, 3), dtype=np.uint8)), list)
+
+
+def test_targets_peak_size_offset() -> None:
+    box = (41.0, 21.0, 61.0, 31.0)  # centre (51, 26) → cell (12, 6), offset (0.75, 0.5)
+    t = make_targets([box], width=160, height=120, stride=4)
+    heat = t["heatmap"][0]
+    assert heat.shape == (30, 40)
+    assert heat.max() == 1.0
+    iy, ix = divmod(int(heat.argmax()), 40)
+    assert (ix, iy) == (12, 6)
+    assert float(t["mask"].sum()) == 1.0
+    assert t["size"][:, 6, 12].tolist() == pytest.approx([math.log(20.0), math.log(10.0)])
+    assert t["offset"][:, 6, 12].tolist() == pytest.approx([0.75, 0.5])
+    assert 0.0 < float(heat[6, 13]) < 1.0  # a Gaussian around the peak
+    empty = make_targets([], width=160, height=120)
+    assert float(empty["heatmap"].sum()) == 0.0
+
+
+def test_dataset_flip_mirrors_boxes(tiny_dataset: Path) -> None:
+    plain = YoloDataset(tiny_dataset, "train")
+    flipped = YoloDataset(tiny_dataset, "train", augment=True, flip_prob=1.0, brightness=(1, 1))
+    a, b = plain[0], flipped[0]
+    assert torch.equal(a["image"].flip(-1), b["image"])
+    w = a["heatmap"].shape[-1]
+    ya, xa = divmod(int(a["heatmap"].argmax()), w)
+    yb, xb = divmod(int(b["heatmap"].argmax()), w)
+    assert ya == yb
+    assert abs((w - 1 - xa) - xb) <= 1  # the mirrored centre cell, up to flooring
+
+
+def test_tiny_training_and_evaluation(tiny_dataset: Path, tmp_path: Path) -> None:
+    out = tmp_path / "det.pt"
+    config = TrainDetectorConfig(
+        data=tiny_dataset, out=out, epochs=12, batch=4, lr=5e-3, threads=2, evaluate_val=False
+    )
+    summary = train(config)
+    assert out.is_file()
+    assert summary["steps"] == 24
+    losses = summary["step_losses"]
+    assert np.mean(losses[-4:]) < 0.5 * np.mean(losses[:4])
+    report = evaluate(out, tiny_dataset, "test", threshold=0.05)
+    for key in ("precision", "recall", "mean_iou", "detection_rate"):
+        value = report[key]
+        assert value is None or 0.0 <= value <= 1.0, key
+    assert report["visible_frames"] == 4
+    assert report["detection_rate"] is not None
+    assert set(report["by_distance"]) == {"0-10m", "10-20m", "20-40m"}
+    assert set(report["by_condition"]) == {"fog", "clear", "night", "day"}
+    assert sum(v["frames"] for v in report["by_distance"].values()) == 4
