@@ -146,14 +146,16 @@ def load_controller(spec: str, env: EnvConfig) -> Controller:
     return load_policy(spec)
 
 
-def policy_env(config: EvalConfig) -> EvalConfig:
-    """Evaluate under the env the policy was trained with (camera, limits, history)."""
+def policy_and_env(config: EvalConfig) -> tuple[Controller, EvalConfig]:
+    """The controller to evaluate, and the config with the env it was trained under
+    (camera, limits, history); the policy file is read once."""
     if config.policy == "pid":
-        return config
-    trained = load_policy(config.policy).meta.get("env")
-    if not trained:
-        return config
-    return config.model_copy(update={"env": EnvConfig.model_validate(trained)})
+        return load_controller("pid", config.env), config
+    policy = load_policy(config.policy)
+    trained = policy.meta.get("env")
+    if trained:
+        config = config.model_copy(update={"env": EnvConfig.model_validate(trained)})
+    return policy, config
 
 
 @dataclass
@@ -303,9 +305,9 @@ class ControllerResult(BaseModel):
 
 def evaluate(config: EvalConfig) -> dict[str, Any]:
     """Run the evaluation, write traces, ``metrics.json`` and the report; return metrics."""
-    config = policy_env(config)
+    policy, config = policy_and_env(config)
     scenarios = resolve_scenarios(config)
-    controllers = [load_controller(config.policy, config.env)]
+    controllers = [policy]
     if config.compare:
         controllers.append(load_controller(config.compare, config.env))
     names = [c.name for c in controllers]

@@ -288,7 +288,12 @@ class Trainer:
                 self.steps += int(keep.sum())
                 window_steps += int(keep.sum())
                 done = terminated | truncated
-                tails = self.agent.value(final, self.agent.act(final))
+                # The bootstrap of a cut episode's value error; rare, so only when needed.
+                cut = truncated & ~terminated & keep
+                tail_of: dict[int, float] = {}
+                if cut.any():
+                    tails = self.agent.value(final[cut], self.agent.act(final[cut]))
+                    tail_of = dict(zip(np.flatnonzero(cut).tolist(), tails.tolist(), strict=True))
                 for i in range(cfg.envs):
                     result = vec.results[i]
                     if not keep[i]:
@@ -299,7 +304,7 @@ class Trainer:
                     tallies[i].add(result, float(values[i]), cfg.ddpg.reward_offset)
                     if done[i]:
                         self.episodes += 1
-                        tail = 0.0 if terminated[i] else float(tails[i])
+                        tail = tail_of.get(i, 0.0)
                         row = self._episode_row(tallies[i], i, result, tail, bool(terminated[i]))
                         run_log.row("episode", row)
                         returns.append(row["return"])
