@@ -1,8 +1,11 @@
-"""``chaser detector ...``: the detector's data and training (the service is issue 3's rest)."""
+"""``chaser detector ...``: the detector's data, training and HTTP service."""
 
 from __future__ import annotations
 
 import argparse
+import json
+import sys
+from pathlib import Path
 
 
 def add_commands(subparsers: argparse._SubParsersAction) -> None:
@@ -21,6 +24,26 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
     add_train_arguments(train)
     train.set_defaults(func=_train)
 
+    from detector_service.settings import DEFAULT_PORT, DetectorServerSettings
+
+    defaults = DetectorServerSettings()
+    serve = sub.add_parser("serve", help="serve the detector over HTTP (gunicorn)")
+    serve.add_argument("--host", default=defaults.host, help="bind address (default loopback)")
+    serve.add_argument("--port", type=int, default=DEFAULT_PORT)
+    serve.add_argument("--weights", type=Path, default=defaults.weights, help="weights file")
+    serve.add_argument("--workers", type=int, default=defaults.workers, help="processes")
+    serve.add_argument("--threads", type=int, default=defaults.threads, help="per worker")
+    serve.add_argument(
+        "--torch-threads", type=int, default=defaults.torch_threads, help="per worker"
+    )
+    serve.add_argument("--max-body", type=int, default=defaults.max_body_bytes, help="bytes")
+    serve.add_argument("--max-pixels", type=int, default=defaults.max_pixels, help="per image")
+    serve.add_argument("--max-batch", type=int, default=defaults.max_batch, help="frames")
+    serve.set_defaults(func=_serve)
+
+    openapi = sub.add_parser("openapi", help="print the service's OpenAPI document")
+    openapi.set_defaults(func=_openapi)
+
 
 def _dataset(args: argparse.Namespace) -> int:
     from detector_service.dataset import run
@@ -32,3 +55,38 @@ def _train(args: argparse.Namespace) -> int:
     from detector_service.train import run
 
     return run(args)
+
+
+def _serve(args: argparse.Namespace) -> int:
+    from pydantic import ValidationError
+
+    from detector_service.model import WeightsError
+    from detector_service.serve import serve
+    from detector_service.settings import DetectorServerSettings
+
+    try:
+        settings = DetectorServerSettings(
+            host=args.host,
+            port=args.port,
+            weights=args.weights,
+            workers=args.workers,
+            threads=args.threads,
+            torch_threads=args.torch_threads,
+            max_body_bytes=args.max_body,
+            max_pixels=args.max_pixels,
+            max_batch=args.max_batch,
+        )
+        serve(settings)
+    except (ValidationError, WeightsError) as exc:
+        print(f"chaser detector serve: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+def _openapi(args: argparse.Namespace) -> int:
+    from shared_schemas.openapi import DETECTOR_ROUTES, build_openapi
+    from shared_schemas.version import PACKAGE_VERSION
+
+    doc = build_openapi("chaser detector service", PACKAGE_VERSION, DETECTOR_ROUTES)
+    print(json.dumps(doc, indent=2))
+    return 0

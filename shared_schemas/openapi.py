@@ -14,6 +14,15 @@ from pydantic import BaseModel
 from pydantic.json_schema import models_json_schema
 
 from shared_schemas.config import EnvConfig
+from shared_schemas.detector import (
+    IMAGE_TYPES,
+    RAW_TYPES,
+    BatchDetectQuery,
+    BatchDetectResponse,
+    DetectorInfo,
+    DetectQuery,
+    DetectResponse,
+)
 from shared_schemas.sim import (
     BatchStepRequest,
     BatchStepResponse,
@@ -48,6 +57,8 @@ class Route:
     content: str = "application/json"
     """Media type of the success body (``image/png`` for frames, text for metrics)."""
     alternatives: tuple[str, ...] = field(default=())
+    body_types: tuple[str, ...] = ()
+    """Media types of a binary request body (an image), for routes without a JSON ``request``."""
 
 
 ENV_ERRORS = (404, 422)
@@ -106,10 +117,37 @@ SIM_ROUTES: tuple[Route, ...] = (
 )
 
 
+DETECTOR_ROUTES: tuple[Route, ...] = (
+    Route("get", "/healthz", "Liveness probe (never needs a token)", Health),
+    Route("get", "/v1/info", "Model, input types, classes, limits, version", DetectorInfo),
+    Route("get", "/openapi.json", "This document", content="application/json"),
+    Route("get", "/metrics", "Prometheus metrics", content="text/plain"),
+    Route(
+        "post",
+        "/v1/detect",
+        "Boxes of one image sent as the raw body (PNG, JPEG, or raw RGB with width/height)",
+        DetectResponse,
+        query=DetectQuery,
+        body_types=IMAGE_TYPES,
+        errors=BODY_ERRORS,
+    ),
+    Route(
+        "post",
+        "/v1/detect/batch",
+        "Boxes of count raw RGB frames of one size, sent back to back as the body",
+        BatchDetectResponse,
+        query=BatchDetectQuery,
+        body_types=RAW_TYPES,
+        errors=BODY_ERRORS,
+    ),
+)
+
+
 def _query_parameters(model: type[BaseModel]) -> list[dict[str, Any]]:
     schema = model.model_json_schema()
+    required = set(schema.get("required", []))
     return [
-        {"name": name, "in": "query", "required": False, "schema": prop}
+        {"name": name, "in": "query", "required": name in required, "schema": prop}
         for name, prop in schema.get("properties", {}).items()
     ]
 
@@ -136,6 +174,12 @@ def build_openapi(title: str, version: str, routes: tuple[Route, ...]) -> dict[s
             op["requestBody"] = {
                 "required": False,
                 "content": {"application/json": {"schema": _ref(r.request)}},
+            }
+        elif r.body_types:
+            binary = {"type": "string", "format": "binary"}
+            op["requestBody"] = {
+                "required": True,
+                "content": {t: {"schema": binary} for t in r.body_types},
             }
         responses: dict[str, Any] = {}
         if r.status == 204:

@@ -13,19 +13,23 @@ from typing import TypeVar
 
 import orjson
 from flask import Flask, Response, current_app, g, request
-from pydantic import BaseModel, ValidationError
-from werkzeug.exceptions import HTTPException, RequestEntityTooLarge
+from pydantic import BaseModel
 
 from shared_schemas.config import EnvConfig, ScenarioName
 from shared_schemas.openapi import SIM_ROUTES, build_openapi
+from shared_schemas.responses import (
+    JSON,
+    error_response,
+    install_error_handlers,
+    json_response,
+    read_body,
+)
 from shared_schemas.sim import (
     BatchStepRequest,
     BatchStepResponse,
     BatchStepResult,
     EnvCreated,
     EnvList,
-    ErrorBody,
-    ErrorDetail,
     Health,
     RenderQuery,
     ResetRequest,
@@ -46,25 +50,10 @@ log = logging.getLogger("chaser.sim")
 
 M = TypeVar("M", bound=BaseModel)
 
-JSON = "application/json"
-
-
-def json_response(model: BaseModel, status: int = 200) -> Response:
-    return Response(model.model_dump_json(), status=status, mimetype=JSON)
-
-
-def error_response(code: str, message: str, status: int, details: list[ErrorDetail]) -> Response:
-    body = ErrorBody(error=code, message=message, status=status, details=details)
-    return json_response(body, status)
-
 
 def parse_body(model: type[M]) -> M:
     """The request body as ``model``; an empty body means ``{}`` (all defaults)."""
-    data = request.get_data(cache=False)
-    limit = current_app.config["MAX_CONTENT_LENGTH"]
-    if request.content_length is None and len(data) >= limit:
-        # A chunked body is cut at the limit rather than refused: refuse it here.
-        raise RequestEntityTooLarge(f"the body is over the {limit} byte limit")
+    data = read_body(current_app.config["MAX_CONTENT_LENGTH"])
     if not data.strip():
         data = b"{}"
     elif request.mimetype != JSON:
@@ -72,17 +61,6 @@ def parse_body(model: type[M]) -> M:
             f"send the body as {JSON} (got {request.mimetype or 'no content type'!r})"
         )
     return model.model_validate_json(data)
-
-
-def _details(exc: ValidationError) -> list[ErrorDetail]:
-    return [
-        ErrorDetail(
-            loc=[str(x) if not isinstance(x, int) else x for x in e["loc"]],
-            msg=e["msg"],
-            type=e["type"],
-        )
-        for e in exc.errors(include_url=False, include_input=False)
-    ]
 
 
 def describe(env_id: str, env: ChaseEnv) -> EnvCreated:
@@ -125,27 +103,7 @@ def create_app(settings: SimServerSettings | None = None) -> Flask:
     def _sim_error(exc: SimError) -> Response:
         return error_response(exc.code, str(exc), exc.status, [])
 
-    @app.errorhandler(ValidationError)
-    def _invalid(exc: ValidationError) -> Response:
-        details = _details(exc)
-        if any(d.type == "json_invalid" for d in details):
-            return error_response("invalid_json", "the body is not valid JSON", 400, details)
-        fields = ", ".join(".".join(str(x) for x in d.loc) or "body" for d in details)
-        return error_response("validation_error", f"invalid field(s): {fields}", 422, details)
-
-    @app.errorhandler(HTTPException)
-    def _http(exc: HTTPException) -> Response:
-        code = (exc.name or "error").lower().replace(" ", "_")
-        response = error_response(code, exc.description or code, exc.code or 500, [])
-        for name, value in exc.get_headers():
-            if name.lower() != "content-type":  # keep e.g. Allow on a 405
-                response.headers[name] = value
-        return response
-
-    @app.errorhandler(Exception)
-    def _unexpected(exc: Exception) -> Response:
-        log.exception("unhandled error on %s %s", request.method, request.path)
-        return error_response("internal_error", f"{type(exc).__name__}: {exc}", 500, [])
+    install_error_handlers(app, log)
 
     # ---- service --------------------------------------------------------------------
 

@@ -1,0 +1,251 @@
+"""A lean HTTP client of the detector service, for the sim's ``detector`` mode and benches.
+
+Like ``trainer_client.sim_client``: ``http.client`` over one kept-alive connection
+(``requests`` would add about a millisecond a call, half the detector's budget),
+bodies parsed by the ``shared_schemas`` models. Frames go as raw RGB straight from
+the numpy buffer (no PNG encoding, no copy).
+
+Retries differ from the sim client's on purpose: a detection changes nothing on
+the server, so a request whose connection broke can always be sent again. A refused
+connection is retried with the ``RetryPolicy``'s backoff, a kept-alive socket the
+server closed is reopened at once; a timeout is not retried (a slow server would
+only be slower). Then the client raises ``DetectorUnavailable``, as it does for
+any 5xx; a 4xx (the request's own fault) is a ``DetectorRequestError``.
+
+Thread safety: one instance serialises its calls on its one connection (a lock),
+so sharing it between threads is safe but not parallel; give each env its own
+client for concurrent frames. After a fork the child opens its own connection.
+"""
+
+from __future__ import annotations
+
+import http.client
+import os
+import socket
+import threading
+import time
+import urllib.parse
+from collections.abc import Sequence
+from typing import TypeVar
+
+import numpy as np
+from pydantic import BaseModel, ValidationError
+
+from shared_schemas.detector import (
+    BatchDetectResponse,
+    DetectedBox,
+    DetectorInfo,
+    DetectResponse,
+)
+from shared_schemas.sim import ErrorBody, Health
+from trainer_client.sim_client import RetryPolicy
+
+M = TypeVar("M", bound=BaseModel)
+
+RAW_RGB = "image/x-raw-rgb"
+RECONNECT_ERRORS = (http.client.RemoteDisconnected, ConnectionResetError, BrokenPipeError)
+"""The connection broke before an answer: the request is resent (it is idempotent)."""
+NOT_SENT_ERRORS = (ConnectionRefusedError, socket.gaierror)
+"""Nothing reached a server: retried after the policy's pause."""
+
+
+class DetectorClientError(Exception):
+    """Base of the errors the detector client raises."""
+
+
+class DetectorUnavailable(DetectorClientError):
+    """No answer from the service (unreachable, timed out, connection lost) or a 5xx."""
+
+    def __init__(self, url: str, reason: str) -> None:
+        super().__init__(f"detector service {url} unavailable: {reason}")
+        self.url = url
+        self.reason = reason
+
+
+class DetectorRequestError(DetectorClientError):
+    """The service refused the request (4xx); ``body`` says which field or problem."""
+
+    def __init__(self, url: str, status: int, body: ErrorBody | None, raw: bytes) -> None:
+        detail = body.message if body else raw[:200].decode(errors="replace")
+        super().__init__(f"detector service {url}: HTTP {status}: {detail}")
+        self.url = url
+        self.status = status
+        self.body = body
+
+
+def _frame(image_rgb: np.ndarray) -> np.ndarray:
+    if image_rgb.ndim != 3 or image_rgb.shape[2] != 3 or image_rgb.dtype != np.uint8:
+        raise ValueError(
+            f"expected an (H, W, 3) uint8 RGB frame, got {image_rgb.shape} {image_rgb.dtype}"
+        )
+    return np.ascontiguousarray(image_rgb)
+
+
+def _threshold(threshold: float | None) -> str:
+    return "" if threshold is None else f"&threshold={threshold!r}"
+
+
+class DetectorClient:
+    """``DetectorClient("http://127.0.0.1:8200").detect(frame)`` → boxes in that frame's pixels."""
+
+    def __init__(self, url: str, timeout_s: float = 5.0, retry: RetryPolicy | None = None) -> None:
+        parts = urllib.parse.urlsplit(url)
+        if parts.scheme not in ("http", "https") or not parts.hostname:
+            raise ValueError(f"expected http(s)://host:port, got {url!r}")
+        self.url = url.rstrip("/")
+        self._prefix = parts.path.rstrip("/")
+        self._https = parts.scheme == "https"
+        self._host = parts.hostname
+        self._port = parts.port or (443 if self._https else 80)
+        self.timeout_s = timeout_s
+        self.retry = retry or RetryPolicy()
+        self._conn: http.client.HTTPConnection | None = None
+        self._pid = os.getpid()
+        self._lock = threading.Lock()
+
+    # ---- transport ------------------------------------------------------------------
+
+    def _connection(self) -> http.client.HTTPConnection:
+        if self._pid != os.getpid():  # forked: the parent's socket is not ours to use
+            self._conn, self._pid = None, os.getpid()
+        if self._conn is None:
+            kind = http.client.HTTPSConnection if self._https else http.client.HTTPConnection
+            self._conn = kind(self._host, self._port, timeout=self.timeout_s)
+        return self._conn
+
+    def _drop(self) -> None:
+        if self._conn is not None:
+            self._conn.close()
+            self._conn = None
+
+    def request(
+        self,
+        method: str,
+        path: str,
+        body: bytes | memoryview | None = None,
+        content_type: str | None = None,
+    ) -> tuple[int, bytes]:
+        """``(status, body)`` of one request, retried as the module docstring says.
+
+        Raises ``DetectorUnavailable`` when no answer came, or the answer was a 5xx.
+        """
+        headers = {"Content-Type": content_type} if content_type else {}
+        pauses = self.retry.pauses()
+        reopened = False
+        with self._lock:
+            while True:
+                conn = self._connection()
+                try:
+                    conn.request(method, self._prefix + path, body=body, headers=headers)
+                    response = conn.getresponse()
+                    data = response.read()
+                except RECONNECT_ERRORS as exc:
+                    self._drop()
+                    if not reopened:  # a kept-alive socket the server closed while idle
+                        reopened = True
+                        continue
+                    if not pauses:
+                        raise DetectorUnavailable(self.url, f"{type(exc).__name__}: {exc}") from exc
+                    time.sleep(pauses.pop(0))
+                    continue
+                except NOT_SENT_ERRORS as exc:
+                    self._drop()
+                    if not pauses:
+                        raise DetectorUnavailable(self.url, f"{type(exc).__name__}: {exc}") from exc
+                    time.sleep(pauses.pop(0))
+                    continue
+                except (OSError, http.client.HTTPException) as exc:  # timeouts included
+                    self._drop()
+                    raise DetectorUnavailable(self.url, f"{type(exc).__name__}: {exc}") from exc
+                if response.will_close:
+                    self._drop()
+                break
+        if response.status >= 500:
+            error = self._error_body(data)
+            detail = error.message if error else data[:200].decode(errors="replace")
+            raise DetectorUnavailable(self.url, f"HTTP {response.status}: {detail}")
+        if response.status >= 400:
+            raise DetectorRequestError(self.url, response.status, self._error_body(data), data)
+        return response.status, data
+
+    @staticmethod
+    def _error_body(data: bytes) -> ErrorBody | None:
+        try:
+            return ErrorBody.model_validate_json(data)
+        except ValidationError:
+            return None
+
+    def _call(
+        self,
+        method: str,
+        path: str,
+        model: type[M],
+        body: bytes | memoryview | None = None,
+        content_type: str | None = None,
+    ) -> M:
+        _, data = self.request(method, path, body, content_type)
+        try:
+            return model.model_validate_json(data)
+        except ValidationError as exc:
+            raise DetectorUnavailable(
+                self.url, f"answer is not a {model.__name__} (another service on this port?)"
+            ) from exc
+
+    # ---- API ------------------------------------------------------------------------
+
+    def health(self) -> Health:
+        return self._call("GET", "/healthz", Health)
+
+    def info(self) -> DetectorInfo:
+        return self._call("GET", "/v1/info", DetectorInfo)
+
+    def detect_response(
+        self, image_rgb: np.ndarray, threshold: float | None = None
+    ) -> DetectResponse:
+        """The whole answer for one (H, W, 3) uint8 RGB frame, sent as raw RGB."""
+        frame = _frame(image_rgb)
+        height, width = frame.shape[:2]
+        path = f"/v1/detect?width={width}&height={height}{_threshold(threshold)}"
+        return self._call("POST", path, DetectResponse, frame.data.cast("B"), RAW_RGB)
+
+    def detect(self, image_rgb: np.ndarray, threshold: float | None = None) -> list[DetectedBox]:
+        """Boxes (pixels of ``image_rgb``, clipped to it), most confident first."""
+        return self.detect_response(image_rgb, threshold).boxes
+
+    def best_box(
+        self, image_rgb: np.ndarray, threshold: float | None = None
+    ) -> tuple[tuple[float, float, float, float], float] | None:
+        """The most confident box and its confidence, or ``None`` when nothing is found."""
+        boxes = self.detect(image_rgb, threshold)
+        if not boxes:
+            return None
+        b = boxes[0]
+        return (b.x_low, b.y_low, b.x_high, b.y_high), b.confidence
+
+    def detect_encoded(
+        self, data: bytes, media_type: str, threshold: float | None = None
+    ) -> DetectResponse:
+        """The answer for a PNG or JPEG file's bytes (``media_type`` image/png, image/jpeg)."""
+        path = f"/v1/detect?{_threshold(threshold)[1:]}" if threshold is not None else "/v1/detect"
+        return self._call("POST", path, DetectResponse, data, media_type)
+
+    def detect_batch(
+        self, images_rgb: Sequence[np.ndarray] | np.ndarray, threshold: float | None = None
+    ) -> BatchDetectResponse:
+        """Answers for frames of one size in one request (``POST /v1/detect/batch``)."""
+        frames = np.ascontiguousarray(np.stack([_frame(img) for img in images_rgb]))
+        count, height, width = frames.shape[:3]
+        path = (
+            f"/v1/detect/batch?count={count}&width={width}&height={height}{_threshold(threshold)}"
+        )
+        return self._call("POST", path, BatchDetectResponse, frames.data.cast("B"), RAW_RGB)
+
+    def close(self) -> None:
+        with self._lock:
+            self._drop()
+
+    def __enter__(self) -> DetectorClient:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
