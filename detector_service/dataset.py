@@ -69,7 +69,10 @@ class DatasetConfig(BaseModel):
         (1, 6), description="random-action control steps before each frame (inclusive)"
     )
     min_box_px: float = Field(2.0, ge=0.0, description="smaller positives are skipped")
-    distance_m: Range = Field((4.0, 40.0), description="intruder spawn distance")
+    distance_m: Range = Field(
+        (3.0, 30.0),
+        description="intruder spawn distance (the env spawns at 8-18 m and chases at ~10 m)",
+    )
     altitude_m: Range = Field((6.0, 40.0), description="chaser spawn altitude")
     buildings: tuple[int, int] = Field((0, 12), description="random box buildings (inclusive)")
     action_scale: float = Field(
@@ -82,7 +85,7 @@ class DatasetConfig(BaseModel):
     gamma: Range = Field((0.7, 1.4))
     fog_prob: float = Field(0.3, ge=0.0, le=1.0, description="share of frames with haze")
     fog_visibility_m: Range = Field(
-        (30.0, 400.0), description="haze: distance at which 95 % of the light is fog"
+        (50.0, 500.0), description="haze: distance at which 95 % of the light is fog"
     )
     blur_prob: float = Field(0.3, ge=0.0, le=1.0, description="share with motion blur")
     blur_px: tuple[int, int] = Field((3, 9), description="motion blur kernel length")

@@ -54,9 +54,11 @@ class DetectorConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     channels: tuple[int, int, int, int] = Field(
-        (16, 32, 64, 96), description="widths at strides 2, 4, 8 and 16"
+        (8, 16, 48, 96),
+        description="widths at strides 2, 4, 8 and 16: thin where the maps are large "
+        "(that is where the time goes), wide where they are small",
     )
-    head_channels: int = Field(48, ge=8, description="width of the stride-4 head")
+    head_channels: int = Field(32, ge=8, description="width of the stride-4 head")
     stride: Literal[4] = Field(4, description="output stride (fixed by the architecture)")
     train_size: tuple[int, int] = Field(
         (320, 240), description="(width, height) the model is trained and benchmarked at"

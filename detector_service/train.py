@@ -5,6 +5,10 @@ both. The model is fully convolutional, so training batches each hold frames of 
 resolution (``ResolutionBatchSampler``) and every frame is seen at the scale it will
 be seen at in deployment: no letterbox, no resampling, no box rescaling.
 
+Why crops: larger frames are trained as ``crop``-sized windows that hold the whole
+box. A 320x240 frame then costs what a 160x120 one does, yet still shows the model
+the larger drones that resolution sees; evaluation always runs on whole frames.
+
 Targets follow CenterNet: a Gaussian peak (1.0 at the centre cell, radius from the
 box size) in a 1-channel heatmap trained with the penalty-reduced focal loss, and
 ``log(w), log(h)`` plus the sub-cell offset trained with L1 at the centre cell only.
@@ -45,7 +49,7 @@ Box = tuple[float, float, float, float]
 DISTANCE_BUCKETS: tuple[tuple[str, float, float], ...] = (
     ("0-10m", 0.0, 10.0),
     ("10-20m", 10.0, 20.0),
-    ("20-40m", 20.0, math.inf),  # the dataset spawns up to 40 m; farther drift folds in
+    ("20m+", 20.0, math.inf),
 )
 IOU_HIT = 0.5
 """SPEC §2: a frame counts as detected when the best box overlaps the truth this much."""
@@ -73,6 +77,11 @@ class TrainDetectorConfig(BaseModel):
     size_weight: float = Field(1.0, ge=0.0, description="L1 weight of the log-size loss")
     offset_weight: float = Field(1.0, ge=0.0, description="L1 weight of the offset loss")
     flip_prob: float = Field(0.5, ge=0.0, le=1.0)
+    crop: tuple[int, int] | None = Field(
+        (160, 120),
+        description="(width, height) training crops of larger frames, placed to hold the "
+        "whole box; None trains every frame whole",
+    )
     brightness: tuple[float, float] = Field((0.7, 1.3), description="random gain range")
     evaluate_val: bool = Field(True, description="evaluate the val split after training")
     model: DetectorConfig = Field(default_factory=DetectorConfig)
@@ -169,8 +178,9 @@ def read_rgb(path: Path) -> np.ndarray:
 class YoloDataset(Dataset[dict[str, torch.Tensor]]):
     """One split of the YOLO layout at native resolution, with targets for the loss.
 
-    Augmentation (when ``augment``): horizontal flip (boxes mirrored) and a random
-    brightness gain, drawn from the dataset's own seeded generator.
+    Augmentation (when ``augment``): a ``crop``-sized window of larger frames that
+    holds the whole box, horizontal flip (boxes mirrored) and a random brightness
+    gain, drawn from the dataset's own seeded generator.
     """
 
     def __init__(
@@ -182,6 +192,7 @@ class YoloDataset(Dataset[dict[str, torch.Tensor]]):
         flip_prob: float = 0.5,
         brightness: tuple[float, float] = (0.7, 1.3),
         seed: int = 0,
+        crop: tuple[int, int] | None = None,
     ) -> None:
         self.root = Path(root)
         self.split = split
@@ -190,17 +201,25 @@ class YoloDataset(Dataset[dict[str, torch.Tensor]]):
         self.augment = augment
         self.flip_prob = flip_prob
         self.brightness = brightness
+        self.crop = crop if augment else None
         self.rng = np.random.default_rng(seed)
 
     def __len__(self) -> int:
         return len(self.records)
 
-    def resolution(self, index: int) -> tuple[int, int]:
+    def native_resolution(self, index: int) -> tuple[int, int]:
         r = self.records[index]
         return int(r["width"]), int(r["height"])
 
+    def resolution(self, index: int) -> tuple[int, int]:
+        """The size this item comes out at (after any crop): what batches group by."""
+        width, height = self.native_resolution(index)
+        if self.crop is not None and width >= self.crop[0] and height >= self.crop[1]:
+            return self.crop
+        return width, height
+
     def boxes(self, index: int) -> list[Box]:
-        width, height = self.resolution(index)
+        width, height = self.native_resolution(index)
         stem = Path(self.records[index]["image"]).stem
         label = self.root / "labels" / self.split / f"{stem}.txt"
         return [tuple(b) for b in read_yolo_labels(label, width, height)]  # type: ignore[misc]
@@ -210,6 +229,8 @@ class YoloDataset(Dataset[dict[str, torch.Tensor]]):
 
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
         img, boxes = self.image(index), self.boxes(index)
+        if self.crop is not None and self.resolution(index) == self.crop:
+            img, boxes = self._random_crop(img, boxes, *self.crop)
         height, width = img.shape[:2]
         if self.augment:
             if self.rng.random() < self.flip_prob:
@@ -219,6 +240,27 @@ class YoloDataset(Dataset[dict[str, torch.Tensor]]):
             img = np.clip(img.astype(np.float32) * gain, 0, 255).astype(np.uint8)
         image = torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1)
         return {"image": image, **make_targets(boxes, width, height, self.stride)}
+
+    def _random_crop(
+        self, img: np.ndarray, boxes: list[Box], crop_w: int, crop_h: int
+    ) -> tuple[np.ndarray, list[Box]]:
+        """A window holding the first box whole (where it fits), boxes shifted into it."""
+        height, width = img.shape[:2]
+        x_lo, x_hi, y_lo, y_hi = 0, width - crop_w, 0, height - crop_h
+        if boxes:
+            bx0, by0, bx1, by1 = boxes[0]
+            x_lo = max(x_lo, min(x_hi, math.ceil(bx1) - crop_w))
+            x_hi = min(x_hi, max(x_lo, math.floor(bx0)))
+            y_lo = max(y_lo, min(y_hi, math.ceil(by1) - crop_h))
+            y_hi = min(y_hi, max(y_lo, math.floor(by0)))
+        x = int(self.rng.integers(x_lo, x_hi + 1))
+        y = int(self.rng.integers(y_lo, y_hi + 1))
+        kept: list[Box] = []
+        for x0, y0, x1, y1 in boxes:
+            c = (max(x0 - x, 0.0), max(y0 - y, 0.0), min(x1 - x, crop_w), min(y1 - y, crop_h))
+            if c[2] - c[0] >= 1.0 and c[3] - c[1] >= 1.0:
+                kept.append(c)
+        return img[y : y + crop_h, x : x + crop_w], kept
 
 
 class ResolutionBatchSampler(Sampler[list[int]]):
@@ -266,6 +308,7 @@ def train(config: TrainDetectorConfig) -> dict[str, Any]:
         flip_prob=config.flip_prob,
         brightness=config.brightness,
         seed=config.seed,
+        crop=config.crop,
     )
     if len(dataset) == 0:
         raise DatasetError(f"{config.data}: the train split is empty")
@@ -343,6 +386,17 @@ def iou(a: Box, b: Box) -> float:
     return inter / union if union > 0 else 0.0
 
 
+def relative_edge_errors(found: Box, truth: Box) -> tuple[float, float, float, float]:
+    """Each edge's error as a fraction of the true box's width (x) or height (y)."""
+    w, h = max(truth[2] - truth[0], 1e-6), max(truth[3] - truth[1], 1e-6)
+    return (
+        (found[0] - truth[0]) / w,
+        (found[1] - truth[1]) / h,
+        (found[2] - truth[2]) / w,
+        (found[3] - truth[3]) / h,
+    )
+
+
 def _ratio(num: float, den: float) -> float | None:
     return num / den if den > 0 else None
 
@@ -354,6 +408,7 @@ class _Tally:
         self.frames = self.visible = self.hits = 0
         self.tp = self.fp = self.fn = 0
         self.iou_sum = 0.0
+        self.edge_errors: list[tuple[float, float, float, float]] = []
 
     def add(self, truths: list[Box], dets: list[Detection]) -> None:
         self.frames += 1
@@ -370,11 +425,17 @@ class _Tally:
         if truths:
             # The env takes the best box: the rate and IoU judge the top detection.
             self.visible += 1
-            best = max((iou(dets[0].box(), t) for t in truths), default=0.0) if dets else 0.0
+            scores = [iou(dets[0].box(), t) for t in truths] if dets else [0.0]
+            best = max(scores)
             self.iou_sum += best
             self.hits += best >= IOU_HIT
+            if best >= IOU_HIT:
+                self.edge_errors.append(
+                    relative_edge_errors(dets[0].box(), truths[int(np.argmax(scores))])
+                )
 
     def result(self) -> dict[str, Any]:
+        errors = np.asarray(self.edge_errors).reshape(-1)
         return {
             "frames": self.frames,
             "visible_frames": self.visible,
@@ -382,6 +443,7 @@ class _Tally:
             "recall": _ratio(self.tp, self.tp + self.fn),
             "mean_iou": _ratio(self.iou_sum, self.visible),
             "detection_rate": _ratio(self.hits, self.visible),
+            "edge_jitter": float(np.sqrt(np.mean(errors**2))) if errors.size else None,
         }
 
 
@@ -407,7 +469,9 @@ def evaluate(
       IoU >= 0.5 (a split with no detections has precision ``None``);
     * mean_iou / detection_rate: over frames where the intruder is visible, the IoU of
       the most confident box (0 when none) and the share with IoU >= 0.5 (SPEC §2);
-    * ``by_distance`` (0-10, 10-20, 20-40 m) and ``by_condition`` (fog / clear,
+    * ``edge_jitter``: over detected frames, the RMS error of the best box's edges as
+      a fraction of the true box's size (what ``OracleNoise.edge_jitter`` mimics);
+    * ``by_distance`` (0-10, 10-20, 20+ m) and ``by_condition`` (fog / clear,
       night / day), each with the same keys; ``negative_false_alarm_rate`` is the
       share of empty frames with any box.
     """

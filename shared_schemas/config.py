@@ -161,6 +161,53 @@ class SpawnConfig(WireModel):
         return self
 
 
+class OracleNoise(WireModel):
+    """Detector-like errors on the oracle's box, so oracle-trained policies transfer.
+
+    Zero by default (the exact oracle). ``chaser detector calibrate`` measures both
+    numbers from the shipped detector on held-out frames; ``OracleNoise.detector()``
+    in ``sim_server.observation`` loads those measured values.
+    """
+
+    edge_jitter: FiniteFloat = Field(
+        0.0,
+        ge=0.0,
+        le=1.0,
+        description="std of the Gaussian error of each box edge, as a fraction of the "
+        "box's width (x edges) or height (y edges)",
+    )
+    miss_rate: list[tuple[FiniteFloat, FiniteFloat]] = Field(
+        default_factory=list,
+        max_length=64,
+        description="(distance_m, probability) points: a visible intruder goes unseen "
+        "with this probability, linear between points, flat beyond them",
+    )
+
+    @model_validator(mode="after")
+    def _sorted_probabilities(self) -> Self:
+        distances = [d for d, _ in self.miss_rate]
+        if any(b <= a for a, b in pairwise(distances)):
+            raise ValueError("miss_rate: distances must be strictly increasing")
+        if any(not 0.0 <= q <= 1.0 for _, q in self.miss_rate):
+            raise ValueError("miss_rate: probabilities must lie in [0, 1]")
+        return self
+
+
+class DetectorLink(WireModel):
+    """Where the ``detector`` observation mode sends its frames."""
+
+    url: str = Field(
+        "http://127.0.0.1:8200",
+        max_length=2048,
+        pattern=r"^https?://[^\s/]+(/.*)?$",
+        description="the detector service's base URL",
+    )
+    timeout_s: FiniteFloat = Field(5.0, gt=0.0, le=60.0, description="per request")
+    threshold: FiniteFloat | None = Field(
+        None, gt=0.0, lt=1.0, description="confidence threshold; null: the model's default"
+    )
+
+
 class EnvConfig(WireModel):
     """Everything that defines one environment; the body of ``POST /v1/envs``."""
 
@@ -179,9 +226,14 @@ class EnvConfig(WireModel):
     )
     max_steps: int = Field(1500, ge=1, le=1_000_000, description="truncation horizon")
     lost_limit: int = Field(50, ge=1, le=100_000, description="T_max, steps out of view")
-    observation_mode: Literal["oracle"] = Field(
-        "oracle", description="'oracle' projects the intruder's hull into the image"
+    observation_mode: Literal["oracle", "detector"] = Field(
+        "oracle",
+        description="'oracle' projects the intruder's hull into the image (with optional "
+        "oracle_noise); 'detector' renders the frame and asks the detector service. The "
+        "reward, visibility and the lost limit always use the true (oracle) box",
     )
+    oracle_noise: OracleNoise = OracleNoise()
+    detector: DetectorLink = DetectorLink()
     history: int = Field(5, ge=1, le=32, description="observations stacked in the state")
     intruder_min_speed_mps: FiniteFloat = Field(5.0, ge=0.5, le=25.0)
     intruder_max_speed_mps: FiniteFloat = Field(10.0, ge=0.5, le=25.0)

@@ -106,6 +106,17 @@ class StepInfo(WireModel):
     time_s: float = Field(description="simulated time in this episode")
     scenario: ScenarioName = Field(description="intruder behaviour of this episode")
     true_box: Box | None = Field(description="oracle box; null when not visible")
+    observed_box: Box | None = Field(
+        None,
+        description="the box in the observation: the oracle's (maybe with noise) or the "
+        "detector's best; null when not seen",
+    )
+    detection_confidence: float | None = Field(
+        None, description="the detector's confidence in observed_box (detector mode)"
+    )
+    detector_latency_ms: float | None = Field(
+        None, description="round trip to the detector service (detector mode)"
+    )
     visible: bool = Field(description="intruder inside the view and not occluded")
     occluded: bool = Field(description="inside the view but hidden by an obstacle")
     steps_lost: int = Field(description="consecutive steps out of view")
@@ -217,7 +228,9 @@ class RenderQuery(WireModel):
     """Query string of ``GET /v1/envs/{id}/render``."""
 
     format: Literal["png", "jpeg"] = "png"
-    boxes: bool = Field(False, description="draw the true box on the frame")
+    boxes: bool = Field(
+        False, description="draw the true box (green) and the observed box (red) on the frame"
+    )
 
 
 class ServerLimits(WireModel):
@@ -259,3 +272,55 @@ class ErrorBody(WireModel):
     message: str
     status: int
     details: list[ErrorDetail] = Field(default_factory=list)
+
+
+# ---- MAVLink vehicle endpoint (``/v1/envs/{id}/mavlink``) ---------------------------------
+
+LINK_PATTERN = r"^(udpout|udpin|tcpin):[A-Za-z0-9.\-]{1,253}:[0-9]{1,5}$"
+
+
+class VehicleAttach(WireModel):
+    """Body of ``POST /v1/envs/{id}/mavlink``: make this env's chaser a MAVLink vehicle."""
+
+    url: str = Field(
+        pattern=LINK_PATTERN,
+        description="the vehicle's end of the link: udpout:HOST:PORT (send to a ground "
+        "station there), udpin:HOST:PORT or tcpin:HOST:PORT (listen)",
+    )
+    speedup: FiniteFloat = Field(
+        1.0, gt=0.0, le=20.0, description="simulated seconds per wall-clock second"
+    )
+    seed: int | None = Field(
+        None, ge=0, le=2**63 - 1, description="seed of the episode started if the env has none"
+    )
+
+
+class VehicleStatus(WireModel):
+    """What the vehicle endpoint of one env is doing (and the latest chase observation)."""
+
+    env_id: str
+    url: str
+    running: bool = Field(description="false once stopped or failed (see error)")
+    error: str | None = None
+    time_s: float = Field(description="vehicle clock (MAVLink time_boot_ms / 1000)")
+    mode: str = Field(description="ArduCopter mode name, e.g. GUIDED")
+    custom_mode: int
+    armed: bool
+    phase: Literal["landed", "takeoff", "flying", "landing"]
+    chase_started: bool = Field(
+        description="the intruder waits at its start until the first takeoff completes"
+    )
+    position_ned: Vec3 = Field(description="m from home (the pad), north-east-down")
+    velocity_ned: Vec3
+    heading_deg: float = Field(description="clockwise from north")
+    peers: int = Field(description="ground stations connected (tcpin) or sent to (udp)")
+    step: int = Field(description="env steps flown in this episode")
+    observation: Observation | None = Field(
+        None, description="the latest chase step's observation; null before the chase"
+    )
+
+
+class VehicleList(WireModel):
+    """Answer to ``GET /v1/mavlink``: every vehicle endpoint of this server."""
+
+    vehicles: list[VehicleStatus]

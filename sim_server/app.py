@@ -39,8 +39,14 @@ from shared_schemas.sim import (
 )
 from shared_schemas.version import PACKAGE_VERSION, PROTOCOL_VERSION
 from sim_server.env import ChaseEnv
-from sim_server.errors import EpisodeOver, InvalidConfig, SimError, UnsupportedMediaType
-from sim_server.imaging import MEDIA_TYPES, TRUE_BOX_BGR, draw_box, encode
+from sim_server.errors import (
+    DetectorUnavailable,
+    EpisodeOver,
+    InvalidConfig,
+    SimError,
+    UnsupportedMediaType,
+)
+from sim_server.imaging import MEDIA_TYPES, OBSERVED_BOX_BGR, TRUE_BOX_BGR, draw_box, encode
 from sim_server.metrics import SimMetrics
 from sim_server.registry import EnvRegistry, Reaper
 from sim_server.settings import SimServerSettings
@@ -119,7 +125,7 @@ def create_app(settings: SimServerSettings | None = None) -> Flask:
                 version=PACKAGE_VERSION,
                 protocol_version=PROTOCOL_VERSION,
                 scenarios=list(ScenarioName),
-                observation_modes=["oracle"],
+                observation_modes=["oracle", "detector"],
                 renderers=["tiny", "egl"] if egl_available() else ["tiny"],
                 limits=ServerLimits(
                     max_envs=settings.max_envs,
@@ -195,12 +201,19 @@ def create_app(settings: SimServerSettings | None = None) -> Flask:
             for env_id, env in zip(ids, envs, strict=True):
                 if env.needs_reset:
                     raise EpisodeOver(f"env {env_id!r}: the episode is over, reset it first")
-            results = [
-                BatchStepResult.model_construct(
-                    env_id=item.env_id, **dict(env.step_wire(item.action))
-                )
-                for item, env in zip(body.items, envs, strict=True)
-            ]
+            try:
+                results = [
+                    BatchStepResult.model_construct(
+                        env_id=item.env_id, **dict(env.step_wire(item.action))
+                    )
+                    for item, env in zip(body.items, envs, strict=True)
+                ]
+            except DetectorUnavailable:
+                # The envs stepped before the failure moved on unseen by the client:
+                # end them all, so every env of the batch says "reset me" alike.
+                for env in envs:
+                    env.end_episode()
+                raise
         metrics.steps.inc(len(results))
         return json_response(BatchStepResponse.model_construct(results=results))
 
@@ -209,7 +222,10 @@ def create_app(settings: SimServerSettings | None = None) -> Flask:
         query = RenderQuery.model_validate(request.args.to_dict())
         with registry.use(env_id) as env:
             rgb = env.frame()
-            box = env.true_box_px
+            box, seen = env.true_box_px, env.observed_box_px
+        # The true box last, on top: where the two agree (the exact oracle) it is green.
+        if query.boxes and seen is not None:
+            rgb = draw_box(rgb, seen, OBSERVED_BOX_BGR)
         if query.boxes and box is not None:
             rgb = draw_box(rgb, box, TRUE_BOX_BGR)
         return Response(encode(rgb, query.format), mimetype=MEDIA_TYPES[query.format])

@@ -44,9 +44,10 @@ from shared_schemas.sim import (
 )
 from sim_server.airframe import load_airframe
 from sim_server.camera import PinholeCamera, PixelBox
-from sim_server.errors import EpisodeOver, InvalidConfig
+from sim_server.errors import DetectorUnavailable, EpisodeOver, InvalidConfig
 from sim_server.flight_controller import GuidedController, wrap_angle
 from sim_server.intruder import IntruderPath, MixedPath, Reference, build_path
+from sim_server.observation import Observed, make_observer
 from sim_server.quadrotor import Quadrotor, RigidState, Vec3, hull_points
 from sim_server.reward import Reward
 from sim_server.world import Building, World, random_buildings
@@ -58,6 +59,8 @@ INTRUDER_MAX_SPEED_MPS = 25.0
 INTRUDER_MAX_CLIMB_MPS = 5.0
 SIGHT_HEIGHT_M = 0.035
 """Height of the motor points the occlusion rays aim at, body frame."""
+NOISE_STREAM = 0x6E6F6973
+"""Seed-sequence key of the observation-noise generator, apart from the episode's own."""
 
 
 def observation_bounds(history: int) -> tuple[np.ndarray, np.ndarray]:
@@ -76,6 +79,7 @@ class StepOutcome:
     visible: bool
     occluded: bool
     box_px: PixelBox | None
+    observed: Observed
     terms: RewardTerms
     terminated: bool
     truncated: bool
@@ -146,6 +150,16 @@ class ChaseEnv(gym.Env[np.ndarray, np.ndarray]):
         self.world = World(config.physics_hz, config.autopilot_hz, config.camera.renderer)
         self.camera = PinholeCamera(config.camera, self.airframe.camera_mount_m)
         self.reward = Reward(config.reward, config.camera.width, config.camera.height)
+        self.observer = make_observer(
+            config.observation_mode,
+            config.oracle_noise,
+            config.detector,
+            config.camera.width,
+            config.camera.height,
+        )
+        self._noise_rng = np.random.default_rng(
+            None if config.seed is None else [config.seed, NOISE_STREAM]
+        )
         self._action_box = gym.spaces.Box(-1.0, 1.0, shape=(ACTION_SIZE,), dtype=np.float32)
         low, high = observation_bounds(config.history)
         self._state_box = gym.spaces.Box(low, high, dtype=np.float32)
@@ -224,6 +238,8 @@ class ChaseEnv(gym.Env[np.ndarray, np.ndarray]):
             seed = self.config.seed
         super().reset(seed=seed)
         self._seeded = True
+        if seed is not None:
+            self._noise_rng = np.random.default_rng([seed, NOISE_STREAM])
         rng = self.np_random
         speed = None
         if scenario is ScenarioName.ANY:
@@ -359,6 +375,14 @@ class ChaseEnv(gym.Env[np.ndarray, np.ndarray]):
         visible = box is not None
         self._steps_lost = 0 if visible else self._steps_lost + 1
         distance = math.dist(chaser.position, intruder.position)
+        frame = None
+        if self.observer.needs_frame:
+            frame = self.camera.render(self.world.client, pose, segmentation=False)[0]
+        try:
+            observed = self.observer.observe(box, distance, frame, self._noise_rng)
+        except DetectorUnavailable:
+            self._done = True  # the physics has moved on without an observation
+            raise
         too_close = distance < self.config.reward.safety_distance_m
         lost_limit_hit = not visible and self._steps_lost >= self.config.lost_limit
         terms = self.reward.terms(box, too_close, lost_limit_hit)
@@ -370,17 +394,19 @@ class ChaseEnv(gym.Env[np.ndarray, np.ndarray]):
         def clip(x: float) -> float:
             return max(-bound, min(bound, x))
 
-        if box is None:
+        seen = observed.box_px
+        if seen is None:
             norm_box = [0.0, 0.0, 0.0, 0.0]
         else:
             w, h = self.camera.width, self.camera.height
-            norm_box = [box[0] / w, box[1] / h, box[2] / w, box[3] / h]
+            norm_box = [seen[0] / w, seen[1] / h, seen[2] / w, seen[3] / h]
         observation = [*norm_box, clip(cy * vx + sy * vy), clip(-sy * vx + cy * vy), clip(vz), yaw]
         return StepOutcome(
             observation=observation,
             visible=visible,
             occluded=occluded,
             box_px=box,
+            observed=observed,
             terms=terms,
             terminated=lost_limit_hit,
             truncated=False,
@@ -413,6 +439,8 @@ class ChaseEnv(gym.Env[np.ndarray, np.ndarray]):
             "occluded": o.occluded,
             "steps_lost": self._steps_lost,
             "true_box_px": o.box_px,
+            "observed_box_px": o.observed.box_px,
+            "detection_confidence": o.observed.confidence,
             "distance_m": o.distance_m,
             "trajectory_error_m": o.trajectory_error_m,
             "too_close": o.too_close,
@@ -453,6 +481,14 @@ class ChaseEnv(gym.Env[np.ndarray, np.ndarray]):
     @property
     def true_box_px(self) -> PixelBox | None:
         return self._outcome.box_px if self._outcome else None
+
+    @property
+    def observed_box_px(self) -> PixelBox | None:
+        return self._outcome.observed.box_px if self._outcome else None
+
+    def end_episode(self) -> None:
+        """End the episode now (a batch the client never saw the results of)."""
+        self._done = True
 
     @property
     def segment(self) -> ScenarioName:
@@ -516,22 +552,27 @@ class ChaseEnv(gym.Env[np.ndarray, np.ndarray]):
             v_y=v[5],
             v_z=v[6],
             yaw=v[7],
-            visible=o.visible,
+            visible=o.observed.box_px is not None,
         )
 
+    def _normalised(self, box: PixelBox | None) -> Box | None:
+        if box is None:
+            return None
+        w, h = self.camera.width, self.camera.height
+        x0, y0, x1, y1 = box
+        return Box.model_construct(x_low=x0 / w, y_low=y0 / h, x_high=x1 / w, y_high=y1 / h)
+
     def _wire_info(self, o: StepOutcome) -> StepInfo:
-        box = None
-        if o.box_px is not None:
-            w, h = self.camera.width, self.camera.height
-            x0, y0, x1, y1 = o.box_px
-            box = Box.model_construct(x_low=x0 / w, y_low=y0 / h, x_high=x1 / w, y_high=y1 / h)
         sp = self._setpoint
         return StepInfo.model_construct(
             step=self.step_count,
             episode=self.episode,
             time_s=self.time_s,
             scenario=self.scenario,
-            true_box=box,
+            true_box=self._normalised(o.box_px),
+            observed_box=self._normalised(o.observed.box_px),
+            detection_confidence=o.observed.confidence,
+            detector_latency_ms=o.observed.latency_ms,
             visible=o.visible,
             occluded=o.occluded,
             steps_lost=self._steps_lost,

@@ -50,3 +50,21 @@ class EpisodeOver(SimError):
 
     status = 409
     code = "needs_reset"
+
+
+class DetectorUnavailable(SimError):
+    """The ``detector`` observation mode could not get an answer from its service.
+
+    The step that needed it has already moved the physics, so its episode is ended:
+    reset once the detector is back (other envs on the server are not touched).
+    """
+
+    status = 503
+    code = "detector_unavailable"
+
+    def __init__(self, url: str, reason: str) -> None:
+        super().__init__(
+            f"detector service at {url} unavailable ({reason}); this env's episode was "
+            "ended: reset it once the detector is back"
+        )
+        self.url = url

@@ -8,6 +8,7 @@ import numpy as np
 from sim_server.camera import PixelBox
 
 TRUE_BOX_BGR = (60, 220, 60)
+OBSERVED_BOX_BGR = (40, 40, 230)
 MEDIA_TYPES = {"png": "image/png", "jpeg": "image/jpeg"}
 
 

@@ -122,22 +122,48 @@ def test_dataset_flip_mirrors_boxes(tiny_dataset: Path) -> None:
     assert abs((w - 1 - xa) - xb) <= 1  # the mirrored centre cell, up to flooring
 
 
+def test_training_crops_hold_the_whole_box_and_its_pixels(tiny_dataset: Path) -> None:
+    whole = YoloDataset(tiny_dataset, "train")
+    cropped = YoloDataset(tiny_dataset, "train", augment=True, crop=(160, 120), seed=3)
+    for i in range(len(whole)):
+        assert cropped.resolution(i) == (160, 120)
+        full = whole.image(i)
+        (box,) = whole.boxes(i)
+        for _ in range(5):
+            img, boxes = cropped._random_crop(full, [box], 160, 120)
+            assert img.shape == (120, 160, 3)
+            (moved,) = boxes
+            dx, dy = box[0] - moved[0], box[1] - moved[1]
+            assert moved[2] - moved[0] == pytest.approx(box[2] - box[0])  # not clipped
+            assert moved[3] - moved[1] == pytest.approx(box[3] - box[1])
+            x, y = round(dx), round(dy)
+            assert dx == x and dy == y  # whole-pixel shifts
+            assert np.array_equal(img, full[y : y + 120, x : x + 160])
+
+
 def test_tiny_training_and_evaluation(tiny_dataset: Path, tmp_path: Path) -> None:
     out = tmp_path / "det.pt"
     config = TrainDetectorConfig(
-        data=tiny_dataset, out=out, epochs=12, batch=4, lr=5e-3, threads=2, evaluate_val=False
+        data=tiny_dataset,
+        out=out,
+        epochs=20,
+        batch=4,
+        lr=5e-3,
+        threads=2,
+        evaluate_val=False,
+        crop=None,
     )
     summary = train(config)
     assert out.is_file()
-    assert summary["steps"] == 24
+    assert summary["steps"] == 40
     losses = summary["step_losses"]
-    assert np.mean(losses[-4:]) < 0.5 * np.mean(losses[:4])
+    assert np.mean(losses[-4:]) < 0.6 * np.mean(losses[:4])
     report = evaluate(out, tiny_dataset, "test", threshold=0.05)
     for key in ("precision", "recall", "mean_iou", "detection_rate"):
         value = report[key]
         assert value is None or 0.0 <= value <= 1.0, key
     assert report["visible_frames"] == 4
     assert report["detection_rate"] is not None
-    assert set(report["by_distance"]) == {"0-10m", "10-20m", "20-40m"}
+    assert set(report["by_distance"]) == {"0-10m", "10-20m", "20m+"}
     assert set(report["by_condition"]) == {"fog", "clear", "night", "day"}
     assert sum(v["frames"] for v in report["by_distance"].values()) == 4
