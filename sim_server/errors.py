@@ -68,3 +68,11 @@ class DetectorUnavailable(SimError):
             "ended: reset it once the detector is back"
         )
         self.url = url
+
+
+class DetectorRefused(DetectorUnavailable):
+    """The detector service answered the sim's frame with a 4xx (e.g. a frame over its
+    pixel limit): a configuration mismatch between the two services."""
+
+    status = 502
+    code = "detector_refused"

@@ -23,7 +23,7 @@ import numpy as np
 
 from shared_schemas.config import DetectorLink, OracleNoise
 from sim_server.camera import PixelBox
-from sim_server.errors import DetectorUnavailable
+from sim_server.errors import DetectorRefused, DetectorUnavailable
 
 
 @dataclass(frozen=True, slots=True)
@@ -124,13 +124,16 @@ class DetectorObserver:
     ) -> Observed:
         if frame is None:
             raise ValueError("the detector observer needs the rendered frame")
+        from detector_service.client import DetectorRequestError
+        from detector_service.client import DetectorUnavailable as ClientUnavailable
+
         start = time.perf_counter()
         try:
             best = self.client.best_box(frame, self.link.threshold)
-        except DetectorUnavailable:
-            raise
-        except Exception as exc:
-            raise DetectorUnavailable(self.link.url, str(exc)) from exc
+        except ClientUnavailable as exc:
+            raise DetectorUnavailable(self.link.url, exc.reason) from exc
+        except DetectorRequestError as exc:
+            raise DetectorRefused(self.link.url, str(exc)) from exc
         latency = 1000.0 * (time.perf_counter() - start)
         if best is None:
             return Observed(None, None, latency)
