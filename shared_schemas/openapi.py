@@ -36,6 +36,9 @@ from shared_schemas.sim import (
     ServerInfo,
     StepRequest,
     StepResult,
+    VehicleAttach,
+    VehicleList,
+    VehicleStatus,
 )
 from shared_schemas.version import PROTOCOL_VERSION
 
@@ -80,7 +83,20 @@ SIM_ROUTES: tuple[Route, ...] = (
     ),
     Route("get", "/v1/envs", "List the envs of this server", EnvList),
     Route("get", "/v1/envs/{env_id}", "Describe one env", EnvCreated, errors=(404,)),
-    Route("delete", "/v1/envs/{env_id}", "Delete an env", status=204, errors=(404,)),
+    Route(
+        "delete",
+        "/v1/envs/{env_id}/mavlink",
+        "Stop the env's MAVLink vehicle (the env stays)",
+        status=204,
+        errors=(404,),
+    ),
+    Route(
+        "delete",
+        "/v1/envs/{env_id}",
+        "Delete an env (and its MAVLink vehicle)",
+        status=204,
+        errors=(404,),
+    ),
     Route(
         "post",
         "/v1/envs/{env_id}/reset",
@@ -114,6 +130,23 @@ SIM_ROUTES: tuple[Route, ...] = (
         alternatives=("image/jpeg",),
         errors=(*ENV_ERRORS, 409),
     ),
+    Route(
+        "post",
+        "/v1/envs/{env_id}/mavlink",
+        "Fly the env's chaser as a MAVLink vehicle (ArduCopter in GUIDED) on a link",
+        VehicleStatus,
+        request=VehicleAttach,
+        status=201,
+        errors=(*ENV_ERRORS, *BODY_ERRORS, 409),
+    ),
+    Route(
+        "get",
+        "/v1/envs/{env_id}/mavlink",
+        "The env's MAVLink vehicle: mode, arming, pose, latest chase observation",
+        VehicleStatus,
+        errors=(404,),
+    ),
+    Route("get", "/v1/mavlink", "Every MAVLink vehicle of this server", VehicleList),
 )
 
 

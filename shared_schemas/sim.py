@@ -283,9 +283,11 @@ class VehicleAttach(WireModel):
     """Body of ``POST /v1/envs/{id}/mavlink``: make this env's chaser a MAVLink vehicle."""
 
     url: str = Field(
+        "udpin:127.0.0.1:0",
         pattern=LINK_PATTERN,
         description="the vehicle's end of the link: udpout:HOST:PORT (send to a ground "
-        "station there), udpin:HOST:PORT or tcpin:HOST:PORT (listen)",
+        "station there), udpin:HOST:PORT or tcpin:HOST:PORT (listen; port 0 picks a free "
+        "one, which the answer's url names); the host must be one the server allows",
     )
     speedup: FiniteFloat = Field(
         1.0, gt=0.0, le=20.0, description="simulated seconds per wall-clock second"
@@ -299,7 +301,7 @@ class VehicleStatus(WireModel):
     """What the vehicle endpoint of one env is doing (and the latest chase observation)."""
 
     env_id: str
-    url: str
+    url: str = Field(description="the link as bound (a port 0 replaced by the real port)")
     running: bool = Field(description="false once stopped or failed (see error)")
     error: str | None = None
     time_s: float = Field(description="vehicle clock (MAVLink time_boot_ms / 1000)")

@@ -36,6 +36,8 @@ from shared_schemas.sim import (
     ServerInfo,
     ServerLimits,
     StepRequest,
+    VehicleAttach,
+    VehicleList,
 )
 from shared_schemas.version import PACKAGE_VERSION, PROTOCOL_VERSION
 from sim_server.env import ChaseEnv
@@ -47,6 +49,8 @@ from sim_server.errors import (
     UnsupportedMediaType,
 )
 from sim_server.imaging import MEDIA_TYPES, OBSERVED_BOX_BGR, TRUE_BOX_BGR, draw_box, encode
+from sim_server.mavlink_link import LinkAddress, LinkError
+from sim_server.mavlink_vehicle import VehicleBusy, VehicleConfig, VehicleTable, vehicle_env_config
 from sim_server.metrics import SimMetrics
 from sim_server.registry import EnvRegistry, Reaper
 from sim_server.settings import SimServerSettings
@@ -91,6 +95,28 @@ def create_app(settings: SimServerSettings | None = None) -> Flask:
     reaper.start()
     app.extensions["chaser_registry"] = registry
     app.extensions["chaser_reaper"] = reaper
+    vehicles = VehicleTable()
+    app.extensions["chaser_vehicles"] = vehicles
+
+    def attach(env_id: str, url: str, speedup: float, seed: int | None) -> None:
+        config = VehicleConfig(url=url, speedup=speedup, seed=seed)
+        try:
+            vehicles.attach(env_id, lambda: registry.use(env_id), config)
+        except LinkError as exc:
+            raise InvalidConfig(f"url: {exc}") from exc
+
+    for url in settings.mavlink:
+        slot = registry.create(settings.mavlink_env or vehicle_env_config())
+        attach(slot.env_id, url, settings.mavlink_speedup, settings.mavlink_seed)
+        log.info("env %s flies as a MAVLink vehicle on %s", slot.env_id, url)
+
+    def refuse_if_flown(env_id: str) -> None:
+        if vehicles.drives(env_id):
+            raise VehicleBusy(
+                f"env {env_id!r} is flown by its MAVLink vehicle: steer it over MAVLink, "
+                "or DELETE /v1/envs/{id}/mavlink first"
+            )
+
     openapi = build_openapi("chaser sim server", PACKAGE_VERSION, SIM_ROUTES)
 
     # ---- cross-cutting ----------------------------------------------------------------
@@ -165,6 +191,7 @@ def create_app(settings: SimServerSettings | None = None) -> Flask:
     @app.delete("/v1/envs/<env_id>")
     def delete_env(env_id: str) -> Response:
         registry.delete(env_id)
+        vehicles.detach(env_id)
         return Response(status=204)
 
     @app.post("/v1/envs/<env_id>/reset")
@@ -178,6 +205,7 @@ def create_app(settings: SimServerSettings | None = None) -> Flask:
     @app.post("/v1/envs/<env_id>/step")
     def step_env(env_id: str) -> Response:
         body = parse_body(StepRequest)
+        refuse_if_flown(env_id)
         with registry.use(env_id) as env:
             result = env.step_wire(body.action)
         metrics.steps.inc()
@@ -196,6 +224,7 @@ def create_app(settings: SimServerSettings | None = None) -> Flask:
             if env_id in seen:
                 raise InvalidConfig(f"items: env {env_id!r} appears more than once")
             seen.add(env_id)
+            refuse_if_flown(env_id)
         with registry.use_many(ids) as envs:
             # Check every env first so a bad item steps none of them.
             for env_id, env in zip(ids, envs, strict=True):
@@ -229,5 +258,36 @@ def create_app(settings: SimServerSettings | None = None) -> Flask:
         if query.boxes and box is not None:
             rgb = draw_box(rgb, box, TRUE_BOX_BGR)
         return Response(encode(rgb, query.format), mimetype=MEDIA_TYPES[query.format])
+
+    # ---- MAVLink vehicles ----------------------------------------------------------------
+
+    @app.get("/v1/mavlink")
+    def list_vehicles() -> Response:
+        return json_response(VehicleList(vehicles=[v.status() for v in vehicles.all()]))
+
+    @app.post("/v1/envs/<env_id>/mavlink")
+    def attach_vehicle(env_id: str) -> Response:
+        body = parse_body(VehicleAttach)
+        registry.get(env_id)  # 404 before any socket is opened
+        host = LinkAddress.parse(body.url).host
+        if host not in settings.mavlink_hosts:
+            raise InvalidConfig(
+                f"url: host {host!r} is not one this server links to "
+                f"({', '.join(settings.mavlink_hosts)}); see --mavlink-host"
+            )
+        attach(env_id, body.url, body.speedup, body.seed)
+        return json_response(vehicles.get(env_id).status(), 201)
+
+    @app.get("/v1/envs/<env_id>/mavlink")
+    def vehicle_status(env_id: str) -> Response:
+        registry.get(env_id)
+        return json_response(vehicles.get(env_id).status())
+
+    @app.delete("/v1/envs/<env_id>/mavlink")
+    def detach_vehicle(env_id: str) -> Response:
+        registry.get(env_id)
+        vehicles.get(env_id)  # 404 when there is none
+        vehicles.detach(env_id)
+        return Response(status=204)
 
     return app
