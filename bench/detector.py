@@ -1,0 +1,178 @@
+"""Detector latency, side by side in one run: in-process vs the HTTP service.
+
+Prints one JSON object:
+
+* ``in_process``: ``Detector.detect_batch`` per frame (ms) at 160x120, 320x240 and
+  640x480, batch 1 and batch 16, under ``torch.set_num_threads(1)`` (one core);
+* ``http``: the round trip through ``DetectorClient`` to a real loopback
+  ``chaser detector serve`` (1 worker, 1 torch thread), raw RGB and PNG (client-side
+  PNG encoding reported apart), the batch endpoint per frame, and the service's own
+  ``latency_ms`` so the transport overhead can be read off.
+
+The frames are uniform noise, the worst case for PNG (it does not compress): a
+rendered sim frame makes a smaller PNG, so ``png_*`` are upper bounds.
+
+Medians over repeated calls, with p90 beside them; the ratios are the figures to
+compare across machines (these machines are noisy). The weights are ``--weights``
+if given, else the shipped file if present, else a seeded fresh ``CenterNet``
+(latency does not depend on the weights' values, only on the architecture).
+
+    python bench/detector.py [--weights FILE] [--budget 2.0]
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import os
+import platform
+import statistics
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+
+from detector_service.client import DetectorClient
+from detector_service.local_server import LocalDetectorServer
+from detector_service.model import CenterNet, Detector, count_parameters, load_weights, save_weights
+from detector_service.settings import DEFAULT_WEIGHTS
+
+SIZES = ((160, 120), (320, 240), (640, 480))
+BATCHES = (1, 16)
+TARGET_160_MS = 2.0
+"""Issue 3's target: at most 2 ms per 160x120 frame on one core."""
+MAX_REPS = 500
+
+
+def timed(fn: Callable[[], object], budget_s: float, min_reps: int = 5) -> list[float]:
+    """Seconds per call of ``fn``: at least ``min_reps`` calls, then until the budget is spent."""
+    fn()  # warm-up: first-call allocations and lazy initialisation
+    times: list[float] = []
+    deadline = time.perf_counter() + budget_s
+    while len(times) < MAX_REPS and (len(times) < min_reps or time.perf_counter() < deadline):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return times
+
+
+def summary(times_s: list[float], per: int = 1) -> dict[str, float]:
+    """Median and p90 in ms per frame (``per`` frames in each timed call)."""
+    ms = sorted(t * 1e3 / per for t in times_s)
+    return {
+        "median_ms": round(statistics.median(ms), 3),
+        "p90_ms": round(ms[min(len(ms) - 1, int(0.9 * len(ms)))], 3),
+        "reps": len(ms),
+    }
+
+
+def frames(width: int, height: int, n: int) -> list[np.ndarray]:
+    rng = np.random.default_rng(0)
+    return [rng.integers(0, 256, (height, width, 3), dtype=np.uint8) for _ in range(n)]
+
+
+def in_process(detector: Detector, budget_s: float) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for width, height in SIZES:
+        for batch in BATCHES:
+            images = frames(width, height, batch)
+            times = timed(functools.partial(detector.detect_batch, images), budget_s)
+            out[f"{width}x{height}_batch{batch}"] = summary(times, batch)
+    return out
+
+
+def over_http(url: str, budget_s: float) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    with DetectorClient(url, timeout_s=30.0) as client:
+        for width, height in SIZES:
+            image = frames(width, height, 1)[0]
+            server_ms: list[float] = []
+
+            def raw_call(image: np.ndarray = image, server_ms: list[float] = server_ms) -> None:
+                server_ms.append(client.detect_response(image).latency_ms)
+
+            raw_times = timed(raw_call, budget_s)
+            bgr = cv2.cvtColor(image, cv2.COLOR_RGB2BGR)
+            encode_times = timed(functools.partial(cv2.imencode, ".png", bgr), budget_s / 4)
+            data = bytes(cv2.imencode(".png", bgr)[1])
+            png_call = functools.partial(client.detect_encoded, data, "image/png")
+            png_times = timed(png_call, budget_s)
+            out[f"{width}x{height}"] = {
+                "raw_rgb_round_trip": summary(raw_times),
+                "server_latency_median_ms": round(statistics.median(server_ms), 3),
+                "png_round_trip": summary(png_times),
+                "png_client_encode": summary(encode_times),
+                "png_bytes": len(data),
+            }
+        batch = frames(160, 120, 16)
+        out["160x120_batch16_endpoint"] = summary(
+            timed(lambda: client.detect_batch(batch), budget_s), 16
+        )
+    return out
+
+
+def load_or_make(weights: Path | None, scratch: Path) -> tuple[Path, str]:
+    """A weights file to bench, and where it came from."""
+    if weights is not None:
+        return weights, str(weights)
+    if DEFAULT_WEIGHTS.exists():
+        return DEFAULT_WEIGHTS, "shipped"
+    torch.manual_seed(0)
+    path = scratch / "fresh.pt"
+    save_weights(path, CenterNet())
+    return path, "fresh CenterNet (no shipped weights yet; latency is the architecture's)"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--weights", type=Path, default=None)
+    parser.add_argument("--budget", type=float, default=2.0, help="seconds per measurement")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    with tempfile.TemporaryDirectory() as scratch:
+        path, source = load_or_make(args.weights, Path(scratch))
+        detector = Detector(load_weights(path))
+        local = in_process(detector, args.budget)
+        with LocalDetectorServer(path) as url:
+            http = over_http(url, args.budget)
+    small = local["160x120_batch1"]["median_ms"]
+    ratios = {
+        f"{w}x{h}_round_trip_to_in_process": round(
+            http[f"{w}x{h}"]["raw_rgb_round_trip"]["median_ms"]
+            / local[f"{w}x{h}_batch1"]["median_ms"],
+            3,
+        )
+        for w, h in SIZES
+    }
+    ratios["160x120_batch16_to_batch1_in_process"] = round(
+        local["160x120_batch16"]["median_ms"] / small, 3
+    )
+    report: dict[str, Any] = {
+        "machine": {
+            "cpu": platform.processor() or platform.machine(),
+            "cores": os.cpu_count(),
+            "python": platform.python_version(),
+            "torch": torch.__version__,
+            "torch_threads": torch.get_num_threads(),
+        },
+        "weights": source,
+        "parameters": count_parameters(detector.model),
+        "in_process_per_frame": local,
+        "http": http,
+        "ratios": ratios,
+        "target_160x120_ms": TARGET_160_MS,
+        "meets_target_160x120": small <= TARGET_160_MS,
+        # The vision-loop rate (render -> detect over HTTP -> step, per sim worker) is
+        # added here as "vision_loop" by the sim's detector-mode work.
+    }
+    print(json.dumps(report, indent=2))
+
+
+if __name__ == "__main__":
+    main()
