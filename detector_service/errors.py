@@ -26,8 +26,8 @@ class ServiceError(Exception):
 
 
 def query_field(name: str, message: str, kind: str) -> ErrorDetail:
-    """An ``ErrorDetail`` for query parameter ``name``."""
-    return ErrorDetail(loc=["query", name], msg=message, type=kind)
+    """An ``ErrorDetail`` for query parameter ``name``, located as pydantic locates query fields."""
+    return ErrorDetail(loc=[name], msg=message, type=kind)
 
 
 class EmptyBody(ServiceError):
