@@ -233,6 +233,8 @@ class DetectorClient:
         self, images_rgb: Sequence[np.ndarray] | np.ndarray, threshold: float | None = None
     ) -> BatchDetectResponse:
         """Answers for frames of one size in one request (``POST /v1/detect/batch``)."""
+        if len(images_rgb) == 0:
+            raise ValueError("detect_batch needs at least one frame")
         frames = np.ascontiguousarray(np.stack([_frame(img) for img in images_rgb]))
         count, height, width = frames.shape[:3]
         path = (
