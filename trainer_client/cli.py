@@ -36,6 +36,11 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
     train.add_argument("--config", help="a JSON TrainConfig; the flags above override its fields")
     train.add_argument("--resume", action="store_true", help="continue the run in --out")
     train.add_argument("--no-progress", action="store_true", help="no progress bar")
+    train.add_argument(
+        "--oracle-noise",
+        choices=["none", "detector"],
+        help="detector: train on the oracle with the shipped detector's measured errors",
+    )
     train.set_defaults(func=_train)
 
     ev = subparsers.add_parser("eval", help="evaluate a policy (and the PID) on the scenarios")
@@ -43,6 +48,11 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
     ev.add_argument("--compare", help="a second controller to fly the same episodes (pid)")
     ev.add_argument("--sim", help="comma-separated sim server URLs; default: start one")
     ev.add_argument("--obs", default="oracle", choices=["oracle", "detector"])
+    ev.add_argument(
+        "--detector",
+        help="detector service URL, as the sim servers reach it, for --obs detector; "
+        "default: start one on loopback with the shipped weights",
+    )
     ev.add_argument(
         "--scenario",
         default="all",
@@ -55,6 +65,26 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
     ev.add_argument("--no-frames", action="store_true", help="skip the FOV snapshots")
     ev.add_argument("--json", action="store_true", help="print per-scenario metrics as JSON")
     ev.set_defaults(func=_eval)
+
+    fly = subparsers.add_parser(
+        "fly", help="fly a policy on an ArduPilot vehicle (or the sim's) over MAVLink"
+    )
+    fly.add_argument(
+        "--mavlink",
+        required=True,
+        help="the vehicle's link: udpin:127.0.0.1:14550 (sim --mavlink udpout, SITL's "
+        "default out), tcp:127.0.0.1:5760 (SITL, sim --mavlink tcpin), /dev/ttyACM0 ...",
+    )
+    fly.add_argument("--policy", default="shipped", help="policy.pt, a run dir, shipped, or pid")
+    fly.add_argument("--sim", help="sim server URL: the oracle box (or frames) of its vehicle")
+    fly.add_argument("--env", help="env id of the sim's vehicle (default: its only one)")
+    fly.add_argument("--camera", help="camera device for --detector (0, /dev/video2, rtsp://...)")
+    fly.add_argument("--detector", help="detector service URL: boxes from frames")
+    fly.add_argument("--altitude", type=float, default=15.0, help="takeoff height, m")
+    fly.add_argument("--rate", type=float, default=10.0, help="setpoints per second (10-20)")
+    fly.add_argument("--duration", type=float, help="seconds of chase (default: until Ctrl-C)")
+    fly.add_argument("--land-wait", type=float, default=0.0, help="seconds to wait for disarm")
+    fly.set_defaults(func=_fly)
 
 
 def _demo(args: argparse.Namespace) -> int:
@@ -81,6 +111,20 @@ def sim_urls(spec: str | None) -> Iterator[list[str]]:
         yield [url]
 
 
+@contextlib.contextmanager
+def detector_url(spec: str | None, obs: str) -> Iterator[str | None]:
+    """The given URL, or (in detector mode) a local detector service for the block."""
+    if spec or obs != "detector":
+        yield spec
+        return
+    from detector_service.card import SHIPPED_WEIGHTS
+    from detector_service.local_server import LocalDetectorServer
+
+    print("no --detector given: starting a detector service on loopback")
+    with LocalDetectorServer(SHIPPED_WEIGHTS) as url:
+        yield url
+
+
 def _train(args: argparse.Namespace) -> int:
     from trainer_client.training import RunExists, TrainConfig, run
 
@@ -96,6 +140,12 @@ def _train(args: argparse.Namespace) -> int:
     base.update({k: v for k, v in flags.items() if v is not None})
     if args.no_progress:
         base["progress"] = False
+    if args.oracle_noise == "detector":
+        from detector_service.card import detector_noise
+
+        base.setdefault("env", {})["oracle_noise"] = detector_noise().model_dump(mode="json")
+    elif args.oracle_noise == "none":
+        base.setdefault("env", {}).pop("oracle_noise", None)
     with sim_urls(args.sim) as urls:
         config = TrainConfig.model_validate({**base, "sims": urls})
         try:
@@ -123,7 +173,9 @@ def _eval(args: argparse.Namespace) -> int:
     }
     if args.seed is not None:
         fields["seed"] = args.seed
-    with sim_urls(args.sim) as urls:
+    with sim_urls(args.sim) as urls, detector_url(args.detector, args.obs) as detector:
+        if detector is not None:
+            fields["detector"] = detector
         try:
             metrics = evaluate(EvalConfig.model_validate({**fields, "sims": urls}))
         except (EvalError, PolicyError) as exc:
@@ -146,3 +198,59 @@ def print_summary(per_scenario: dict[str, dict[str, dict[str, float]]]) -> None:
     for s in scenarios:
         cells = "".join(f"{100 * per_scenario[n][s]['tracking_accuracy']:>9.1f}%" for n in names)
         print(f"{s:<16}{cells}")
+
+
+def _fly(args: argparse.Namespace) -> int:
+    import logging
+
+    from pydantic import ValidationError
+
+    from trainer_client.box_sources import (
+        BoxSource,
+        BoxSourceError,
+        CameraFrames,
+        DetectorBoxes,
+        FrameSource,
+        SimFrames,
+        SimOracleBoxes,
+        find_vehicle_env,
+    )
+    from trainer_client.mavlink_bridge import Bridge, BridgeConfig, flight_controller
+    from trainer_client.policy import PolicyError
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    if args.camera and args.sim:
+        print("chaser fly: give --camera or --sim, not both")
+        return 2
+    if args.camera and not args.detector:
+        print("chaser fly: --camera needs --detector (a detector service URL)")
+        return 2
+    if not args.camera and not args.sim:
+        print("chaser fly: give --sim URL (the sim's vehicle) or --camera DEVICE --detector URL")
+        return 2
+    try:
+        config = BridgeConfig(
+            mavlink=args.mavlink,
+            altitude_m=args.altitude,
+            rate_hz=args.rate,
+            duration_s=args.duration,
+            land_wait_s=args.land_wait,
+        )
+        controller, env = flight_controller(args.policy)
+        source: BoxSource
+        if args.sim:
+            env_id = args.env or find_vehicle_env(args.sim)
+            if args.detector:
+                source = DetectorBoxes(SimFrames(args.sim, env_id), args.detector)
+            else:
+                source = SimOracleBoxes(args.sim, env_id)
+        else:
+            frames: FrameSource = CameraFrames(args.camera)
+            source = DetectorBoxes(frames, args.detector)
+    except (ValidationError, PolicyError, BoxSourceError) as exc:
+        print(f"chaser fly: {exc}")
+        return 2
+    print(f"flying {controller.name} on {args.mavlink}, boxes from {source.name}")
+    report = Bridge(config, controller, env, source).fly()
+    print(report.model_dump_json(indent=2))
+    return 0 if report.reason in ("duration", "interrupted") else 1
