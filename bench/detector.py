@@ -46,6 +46,9 @@ from detector_service.settings import DEFAULT_WEIGHTS
 SIZES = ((160, 120), (320, 240), (640, 480))
 BATCHES = (1, 16)
 TARGET_160_MS = 2.0
+VISION_SIZES = ((160, 120), (320, 240))
+VISION_TARGET = 80.0
+"""Issue 3: env steps/s of one sim worker in detector mode at 160x120."""
 """Issue 3's target: at most 2 ms per 160x120 frame on one core."""
 MAX_REPS = 500
 
@@ -117,6 +120,49 @@ def over_http(url: str, budget_s: float) -> dict[str, Any]:
     return out
 
 
+def vision_loop(url: str, steps: int) -> dict[str, Any]:
+    """Env steps/s of one sim env (one sim worker's loop): physics, render, detect over
+    HTTP, observe; beside the same env under the oracle (no frame at all)."""
+    from shared_schemas.config import EnvConfig
+    from sim_server.env import ChaseEnv
+
+    out: dict[str, Any] = {}
+    for w, h in VISION_SIZES:
+        rates = {}
+        for mode in ("oracle", "detector"):
+            config = EnvConfig.model_validate(
+                {
+                    "camera": {"width": w, "height": h},
+                    "seed": 3,
+                    "scenario": "straight",
+                    "observation_mode": mode,
+                    "detector": {"url": url},
+                }
+            )
+            env = ChaseEnv(config)
+            env.reset()
+            latencies: list[float] = []
+            start = time.perf_counter()
+            for _ in range(steps):
+                _, _, terminated, truncated, info = env.step(np.zeros(4))
+                if info["detector_latency_ms"] is not None:
+                    latencies.append(info["detector_latency_ms"])
+                if terminated or truncated:
+                    env.reset()
+            rates[mode] = steps / (time.perf_counter() - start)
+            if mode == "detector":
+                rates["detect_round_trip_ms"] = float(np.median(latencies))
+            env.close()
+        out[f"{w}x{h}"] = {
+            "oracle_steps_per_s": round(rates["oracle"], 1),
+            "detector_steps_per_s": round(rates["detector"], 1),
+            "detect_round_trip_median_ms": round(rates["detect_round_trip_ms"], 3),
+            "detector_to_oracle": round(rates["detector"] / rates["oracle"], 3),
+            "target_steps_per_s": VISION_TARGET if (w, h) == (160, 120) else None,
+        }
+    return out
+
+
 def load_or_make(weights: Path | None, scratch: Path) -> tuple[Path, str]:
     """A weights file to bench, and where it came from."""
     if weights is not None:
@@ -133,6 +179,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--weights", type=Path, default=None)
     parser.add_argument("--budget", type=float, default=2.0, help="seconds per measurement")
+    parser.add_argument("--vision-steps", type=int, default=300, help="env steps per mode")
     args = parser.parse_args()
     torch.set_num_threads(1)
     with tempfile.TemporaryDirectory() as scratch:
@@ -141,6 +188,7 @@ def main() -> None:
         local = in_process(detector, args.budget)
         with LocalDetectorServer(path) as url:
             http = over_http(url, args.budget)
+            vision = vision_loop(url, args.vision_steps)
     small = local["160x120_batch1"]["median_ms"]
     ratios = {
         f"{w}x{h}_round_trip_to_in_process": round(
@@ -168,8 +216,7 @@ def main() -> None:
         "ratios": ratios,
         "target_160x120_ms": TARGET_160_MS,
         "meets_target_160x120": small <= TARGET_160_MS,
-        # The vision-loop rate (render -> detect over HTTP -> step, per sim worker) is
-        # added here as "vision_loop" by the sim's detector-mode work.
+        "vision_loop": vision,
     }
     print(json.dumps(report, indent=2))
 

@@ -69,7 +69,10 @@ def latency_ms(detector: Detector, repeats: int = 50) -> dict[str, float]:
     return out
 
 
-def make_card(weights: Path, data: Path, command: str) -> dict[str, Any]:
+def make_card(
+    weights: Path, data: Path, command: str, run_summary: dict[str, Any] | None = None
+) -> dict[str, Any]:
+    """The card of ``weights``; ``run_summary`` fills in for weights saved without one."""
     model = load_weights(weights)
     payload = torch.load(weights, map_location="cpu", weights_only=True)
     evaluation = evaluate(weights, data, "test", threads=1)
@@ -80,6 +83,7 @@ def make_card(weights: Path, data: Path, command: str) -> dict[str, Any]:
         "architecture": model.config.model_dump(mode="json"),
         "command": command,
         "train": payload.get("extra", {}).get("train"),
+        "run": payload.get("extra", {}).get("run") or run_summary,
         "data": str(data),
         "test": evaluation,
         "latency_ms_one_thread": latency_ms(Detector(model)),
@@ -103,8 +107,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--weights", type=Path, default=SHIPPED_WEIGHTS)
     parser.add_argument("--data", type=Path, required=True, help="dataset with a test split")
     parser.add_argument("--command", default="", help="the command that made the weights")
+    parser.add_argument("--run-summary", type=Path, help="JSON summary printed by the training")
     args = parser.parse_args(argv)
-    card = make_card(args.weights, args.data, args.command)
+    summary = json.loads(args.run_summary.read_text()) if args.run_summary else None
+    card = make_card(args.weights, args.data, args.command, summary)
     path = args.weights.with_suffix(".json")
     path.write_text(json.dumps(card, indent=2) + "\n")
     print(json.dumps({k: card[k] for k in ("parameters", "latency_ms_one_thread")}, indent=2))

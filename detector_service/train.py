@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 import time
 from collections.abc import Iterator, Sequence
 from pathlib import Path
@@ -353,6 +354,13 @@ def train(config: TrainDetectorConfig) -> dict[str, Any]:
                 stopped = "max_minutes"
                 break
         epoch_losses.append(running / max(batches, 1))
+        elapsed = time.perf_counter() - start
+        print(
+            f"epoch {len(epoch_losses)}: loss {epoch_losses[-1]:.4f}, {steps} steps, "
+            f"{images / elapsed:.0f} images/s, {elapsed / 60:.1f} min",
+            file=sys.stderr,
+            flush=True,
+        )
         if stopped != "epochs":
             break
     seconds = time.perf_counter() - start
@@ -369,7 +377,8 @@ def train(config: TrainDetectorConfig) -> dict[str, Any]:
         "epoch_losses": [round(v, 5) for v in epoch_losses],
         "step_losses": [round(v, 5) for v in step_losses],
     }
-    save_weights(config.out, model, extra={"train": config.model_dump(mode="json")})
+    run = {k: summary[k] for k in ("epochs", "steps", "stopped_by", "seconds", "images_per_s")}
+    save_weights(config.out, model, extra={"train": config.model_dump(mode="json"), "run": run})
     if config.evaluate_val and (config.data / "meta" / "val.jsonl").is_file():
         summary["val"] = evaluate(config.out, config.data, "val")
     return summary
@@ -472,8 +481,8 @@ def evaluate(
     * ``edge_jitter``: over detected frames, the RMS error of the best box's edges as
       a fraction of the true box's size (what ``OracleNoise.edge_jitter`` mimics);
     * ``by_distance`` (0-10, 10-20, 20+ m) and ``by_condition`` (fog / clear,
-      night / day), each with the same keys; ``negative_false_alarm_rate`` is the
-      share of empty frames with any box.
+      night / day) and ``by_resolution`` (WxH), each with the same keys;
+      ``negative_false_alarm_rate`` is the share of empty frames with any box.
     """
     if threads is not None:
         torch.set_num_threads(threads)
@@ -483,6 +492,7 @@ def evaluate(
     overall = _Tally()
     by_distance = {name: _Tally() for name, _, _ in DISTANCE_BUCKETS}
     by_condition = {name: _Tally() for name in ("fog", "clear", "night", "day")}
+    by_resolution: dict[str, _Tally] = {}
     negatives = false_alarms = 0
     start = time.perf_counter()
     for i, record in enumerate(data.records):
@@ -494,6 +504,8 @@ def evaluate(
             by_distance[bucket].add(truths, dets)
         by_condition["fog" if record.get("fog") else "clear"].add(truths, dets)
         by_condition["night" if record.get("night") else "day"].add(truths, dets)
+        size = f"{record['width']}x{record['height']}"
+        by_resolution.setdefault(size, _Tally()).add(truths, dets)
         if not truths:
             negatives += 1
             false_alarms += bool(dets)
@@ -506,6 +518,7 @@ def evaluate(
         "negative_false_alarm_rate": _ratio(false_alarms, negatives),
         "by_distance": {k: v.result() for k, v in by_distance.items()},
         "by_condition": {k: v.result() for k, v in by_condition.items()},
+        "by_resolution": {k: v.result() for k, v in sorted(by_resolution.items())},
         "ms_per_frame": round(1000 * seconds / max(len(data), 1), 3),
     }
 

@@ -441,6 +441,7 @@ class ChaseEnv(gym.Env[np.ndarray, np.ndarray]):
             "true_box_px": o.box_px,
             "observed_box_px": o.observed.box_px,
             "detection_confidence": o.observed.confidence,
+            "detector_latency_ms": o.observed.latency_ms,
             "distance_m": o.distance_m,
             "trajectory_error_m": o.trajectory_error_m,
             "too_close": o.too_close,

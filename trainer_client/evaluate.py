@@ -52,6 +52,12 @@ FRAME_COUNT = 8
 FRAME_SCENARIO = ScenarioName.ZIGZAG.value  # paper Fig. 6 shows a zig-zag episode
 
 
+DETECTOR_CAMERA = {"width": 320, "height": 240}
+"""The camera of detector-mode evaluation unless the env config sets one: the paper's
+640x480 costs 4x the rendering and detection, and at 320x240 a drone 10 m off still
+spans about 10 px (at 160x120 about 5 x 1 px, too few for an IoU >= 0.5 box)."""
+
+
 class EvalError(Exception):
     """The evaluation cannot run as asked (bad scenario spec, missing component)."""
 
@@ -61,6 +67,7 @@ class EvalConfig(BaseModel):
     compare: str | None = Field(None, description="a second controller, e.g. 'pid'")
     sims: list[str] = Field(min_length=1)
     obs: Literal["oracle", "detector"] = "oracle"
+    detector: str | None = Field(None, description="detector service URL (obs 'detector')")
     scenarios: list[str] = ["all"]
     episodes: int = Field(5, ge=1, le=1000, description="episodes per named scenario")
     out: Path = Path("runs/eval")
@@ -82,18 +89,17 @@ class EvalScenario:
 def resolve_scenarios(config: EvalConfig) -> list[EvalScenario]:
     base = config.env.model_dump()
     base["observation_mode"] = config.obs
+    if config.obs == "detector":
+        if config.detector is None:
+            raise EvalError("observation mode 'detector' needs a detector service URL")
+        base["detector"] = {**base["detector"], "url": config.detector}
+        if "camera" not in config.env.model_fields_set:
+            base["camera"] = {**base["camera"], **DETECTOR_CAMERA}
 
     def env(**fields: Any) -> EnvConfig:
         try:
             return EnvConfig.model_validate({**base, **fields})
         except ValidationError as exc:
-            if config.obs == "detector" and any(
-                e["loc"][:1] == ("observation_mode",) for e in exc.errors()
-            ):
-                raise EvalError(
-                    "observation mode 'detector' needs the detector service, which this "
-                    "build of the sim does not have yet; use --obs oracle"
-                ) from exc
             raise EvalError(str(exc)) from exc
 
     out: list[EvalScenario] = []
