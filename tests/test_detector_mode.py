@@ -11,10 +11,8 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-import torch
 
 from detector_service.local_server import LocalDetectorServer
-from detector_service.model import CenterNet, save_weights
 from shared_schemas.config import EnvConfig
 from sim_server.env import ChaseEnv
 from sim_server.errors import DetectorUnavailable
@@ -25,11 +23,8 @@ CAMERA = {"width": 160, "height": 120}
 
 
 @pytest.fixture(scope="module")
-def weights(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    torch.manual_seed(0)
-    path = tmp_path_factory.mktemp("detector") / "fresh.pt"
-    save_weights(path, CenterNet())
-    return path
+def weights(fresh_weights: Path) -> Path:
+    return fresh_weights
 
 
 @pytest.fixture(scope="module")

@@ -29,7 +29,6 @@ from typing import Any
 import cv2
 import numpy as np
 import pytest
-import torch
 
 from chaser.cli import main as chaser_main
 from detector_service.client import (
@@ -40,7 +39,7 @@ from detector_service.client import (
 from detector_service.errors import BadImage, ImageTooLarge
 from detector_service.images import decode_encoded, jpeg_size, png_size
 from detector_service.local_server import LocalDetectorServer
-from detector_service.model import CenterNet, Detector, load_weights, save_weights
+from detector_service.model import Detector, load_weights
 from detector_service.serve import gunicorn_options
 from detector_service.service import clip
 from detector_service.settings import DetectorServerSettings
@@ -204,11 +203,8 @@ def assert_same_boxes(got: list[tuple[float, ...]], want: list[tuple[float, ...]
 
 
 @pytest.fixture(scope="module")
-def weights(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    torch.manual_seed(0)
-    path = tmp_path_factory.mktemp("detector") / "fresh.pt"
-    save_weights(path, CenterNet())
-    return path
+def weights(fresh_weights: Path) -> Path:
+    return fresh_weights
 
 
 @pytest.fixture(scope="module")

@@ -25,8 +25,15 @@ def free_port(host: str = "127.0.0.1") -> int:
         return int(s.getsockname()[1])
 
 
-class LocalSimServer:
-    """``with LocalSimServer() as url:`` runs ``chaser sim serve`` until the block ends."""
+class LocalService:
+    """A ``chaser ... serve`` process on a free loopback port, up until ``stop``.
+
+    Subclasses name the command and how to ask for health; ``start`` waits for the
+    first healthy answer, ``kill`` dies at once (SIGKILL, as a crashed or unplugged
+    host would), ``stop`` shuts down gracefully (SIGTERM, SIGKILL after 15 s).
+    """
+
+    name = "service"
 
     def __init__(
         self,
@@ -40,25 +47,28 @@ class LocalSimServer:
         self.log_path = log_path
         self.process: subprocess.Popen[bytes] | None = None
 
+    def command(self) -> list[str]:
+        raise NotImplementedError
+
+    def healthy(self) -> bool:
+        """One health request: True when it answered, False when nothing did (yet)."""
+        raise NotImplementedError
+
     def start(self) -> str:
-        cmd = [sys.executable, "-m", "chaser", "sim", "serve", "--port", str(self.port)]
         log = open(self.log_path, "ab") if self.log_path else subprocess.DEVNULL  # noqa: SIM115
-        # Its own process group, so ``kill`` takes gunicorn's worker down with the master.
+        # Its own process group, so ``kill`` takes gunicorn's workers down with the master.
         self.process = subprocess.Popen(
-            [*cmd, *self.extra_args], stdout=log, stderr=log, start_new_session=True
+            [*self.command(), *self.extra_args], stdout=log, stderr=log, start_new_session=True
         )
         deadline = time.monotonic() + START_TIMEOUT_S
-        with SimClient(self.url, timeout_s=2.0, retry=RetryPolicy(attempts=1)) as client:
-            while time.monotonic() < deadline:
-                if self.process.poll() is not None:
-                    raise RuntimeError(f"sim server exited with {self.process.returncode}")
-                try:
-                    client.health()
-                    return self.url
-                except SimUnavailable:
-                    time.sleep(0.1)
+        while time.monotonic() < deadline:
+            if self.process.poll() is not None:
+                raise RuntimeError(f"{self.name} exited with {self.process.returncode}")
+            if self.healthy():
+                return self.url
+            time.sleep(0.1)
         self.stop()
-        raise RuntimeError(f"sim server on port {self.port} did not answer in {START_TIMEOUT_S} s")
+        raise RuntimeError(f"{self.name} on port {self.port} did not answer in {START_TIMEOUT_S} s")
 
     def kill(self) -> None:
         """Die at once (SIGKILL), as a crashed or unplugged host would."""
@@ -73,7 +83,7 @@ class LocalSimServer:
         try:
             self.process.wait(timeout=15)
         except subprocess.TimeoutExpired:
-            self.process.kill()
+            os.killpg(self.process.pid, signal.SIGKILL)
             self.process.wait(timeout=5)
 
     def __enter__(self) -> str:
@@ -81,3 +91,20 @@ class LocalSimServer:
 
     def __exit__(self, *exc: object) -> None:
         self.stop()
+
+
+class LocalSimServer(LocalService):
+    """``with LocalSimServer() as url:`` runs ``chaser sim serve`` until the block ends."""
+
+    name = "sim server"
+
+    def command(self) -> list[str]:
+        return [sys.executable, "-m", "chaser", "sim", "serve", "--port", str(self.port)]
+
+    def healthy(self) -> bool:
+        with SimClient(self.url, timeout_s=2.0, retry=RetryPolicy(attempts=1)) as client:
+            try:
+                client.health()
+            except SimUnavailable:
+                return False
+            return True
