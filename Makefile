@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: venv demo test lint unit bench policy clean
+.PHONY: venv demo test lint unit bench policy detector clean
 
 venv: $(STAMP)
 
@@ -34,6 +34,7 @@ test: lint unit
 bench: venv
 	$(BIN)/python bench/sim_throughput.py
 	$(BIN)/python bench/trainer_throughput.py
+	$(BIN)/python bench/detector.py
 
 # Train the shipped policy from scratch (about 25 min on 2 cores), pick its best
 # snapshot on validation seeds (about 6 min), and ship that.
@@ -43,6 +44,16 @@ policy: venv
 	$(BIN)/python -m trainer_client.select runs/shipped --every 4 --episodes 3
 	$(BIN)/python -m trainer_client.ship runs/shipped --policy-file best_policy.pt \
 		--command "$(POLICY_CMD) && python -m trainer_client.select runs/shipped --every 4 --episodes 3"
+
+# Generate the detector's data, train the shipped detector weights and write their model
+# card with the measured oracle noise (about 12 + 40 + 1 min on 2 cores).
+DETECTOR_DATA_CMD := chaser detector dataset --out data/detector --train 12000 --val 600 --test 2000 --seed 0
+DETECTOR_TRAIN_CMD := chaser detector train --data data/detector --out detector_service/weights/detector.pt --epochs 12 --batch 32 --lr 3e-3 --seed 0 --threads 2 --max-minutes 50 --eval-split val
+detector: venv
+	$(BIN)/$(DETECTOR_DATA_CMD)
+	$(BIN)/$(DETECTOR_TRAIN_CMD)
+	$(BIN)/python -m detector_service.card --data data/detector \
+		--command "$(DETECTOR_DATA_CMD) && $(DETECTOR_TRAIN_CMD)"
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache
