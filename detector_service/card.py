@@ -1,6 +1,8 @@
 """The shipped detector's model card: how it was made, how well it does, how fast.
 
-``python -m detector_service.card --weights W --data D --command "..."`` evaluates the
+``python -m detector_service.card --weights W --data D --command "..."`` picks the
+default confidence threshold on the validation split (the lowest that puts a box on
+at most 5 % of the frames without an intruder) and writes it into ``W``, evaluates the
 weights on the dataset's held-out test split, times one forward pass per resolution
 on one thread, and writes ``W`` with a ``.json`` suffix. The card also holds the
 ``oracle_noise`` measured from those errors (edge jitter, miss rate by distance), the
@@ -21,13 +23,16 @@ from typing import Any
 import numpy as np
 import torch
 
-from detector_service.model import Detector, count_parameters, load_weights
-from detector_service.train import DISTANCE_BUCKETS, evaluate
+from detector_service.model import Detector, count_parameters, load_weights, save_weights
+from detector_service.train import DISTANCE_BUCKETS, IOU_HIT, YoloDataset, evaluate, iou
 from shared_schemas.config import OracleNoise
 
 SHIPPED_WEIGHTS = Path(__file__).resolve().parent / "weights" / "detector.pt"
 SHIPPED_CARD = SHIPPED_WEIGHTS.with_suffix(".json")
 LATENCY_SIZES: tuple[tuple[int, int], ...] = ((160, 120), (320, 240), (640, 480))
+THRESHOLDS = (0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.4, 0.5)
+MAX_FALSE_ALARM = 0.05
+"""Most negative (no-intruder) validation frames the chosen threshold may put a box on."""
 
 
 class CardError(Exception):
@@ -45,6 +50,56 @@ def oracle_noise(evaluation: dict[str, Any]) -> OracleNoise:
         points.append((middle, round(1.0 - rate, 4)))
     jitter = evaluation.get("edge_jitter") or 0.0
     return OracleNoise(edge_jitter=round(min(jitter, 1.0), 4), miss_rate=points)
+
+
+def threshold_sweep(
+    weights: Path, data: Path, split: str = "val", thresholds: Sequence[float] = THRESHOLDS
+) -> list[dict[str, float]]:
+    """Detection rate and false-alarm rate on ``split`` at each threshold, one pass.
+
+    The most confident box does not depend on the threshold, only whether it passes;
+    so one decode at the lowest threshold tells every row.
+    """
+    detector = Detector(load_weights(weights))
+    split_data = YoloDataset(data, split)
+    lowest = min(thresholds)
+    hits: list[tuple[float, bool]] = []  # (top confidence, top box hits), visible frames
+    negatives: list[float] = []  # top confidence (0: none), empty frames
+    for i in range(len(split_data)):
+        truths = split_data.boxes(i)
+        dets = detector.detect(split_data.image(i), lowest)
+        top = dets[0].confidence if dets else 0.0
+        if truths:
+            hit = bool(dets) and max(iou(dets[0].box(), t) for t in truths) >= IOU_HIT
+            hits.append((top, hit))
+        else:
+            negatives.append(top)
+    rows = []
+    for t in sorted(thresholds):
+        rate = np.mean([hit and conf >= t for conf, hit in hits]) if hits else float("nan")
+        alarms = np.mean([conf >= t for conf in negatives]) if negatives else 0.0
+        rows.append(
+            {"threshold": t, "detection_rate": float(rate), "false_alarm_rate": float(alarms)}
+        )
+    return rows
+
+
+def choose_threshold(
+    rows: list[dict[str, float]], max_false_alarm: float = MAX_FALSE_ALARM
+) -> float:
+    """The lowest threshold (the most detections) whose false-alarm rate is acceptable."""
+    for row in rows:
+        if row["false_alarm_rate"] <= max_false_alarm:
+            return row["threshold"]
+    return rows[-1]["threshold"]
+
+
+def set_threshold(weights: Path, threshold: float) -> None:
+    """Rewrite ``weights`` with ``threshold`` as the model's default."""
+    payload = torch.load(weights, map_location="cpu", weights_only=True)
+    model = load_weights(weights)
+    model.config = model.config.model_copy(update={"threshold": threshold})
+    save_weights(weights, model, extra=payload.get("extra"))
 
 
 def latency_ms(detector: Detector, repeats: int = 50) -> dict[str, float]:
@@ -73,9 +128,12 @@ def make_card(
     weights: Path, data: Path, command: str, run_summary: dict[str, Any] | None = None
 ) -> dict[str, Any]:
     """The card of ``weights``; ``run_summary`` fills in for weights saved without one."""
+    torch.set_num_threads(1)
+    sweep = threshold_sweep(weights, data, "val")
+    set_threshold(weights, choose_threshold(sweep))
     model = load_weights(weights)
     payload = torch.load(weights, map_location="cpu", weights_only=True)
-    evaluation = evaluate(weights, data, "test", threads=1)
+    evaluation = evaluate(weights, data, "test")
     return {
         "weights": weights.name,
         "bytes": weights.stat().st_size,
@@ -85,6 +143,8 @@ def make_card(
         "train": payload.get("extra", {}).get("train"),
         "run": payload.get("extra", {}).get("run") or run_summary,
         "data": str(data),
+        "threshold": model.config.threshold,
+        "threshold_sweep_val": sweep,
         "test": evaluation,
         "latency_ms_one_thread": latency_ms(Detector(model)),
         "oracle_noise": oracle_noise(evaluation).model_dump(mode="json"),

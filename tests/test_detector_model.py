@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 
+from detector_service.card import choose_threshold, oracle_noise, set_threshold, threshold_sweep
 from detector_service.dataset import DatasetConfig, generate
 from detector_service.model import (
     CenterNet,
@@ -28,6 +29,7 @@ from detector_service.train import (
     make_targets,
     train,
 )
+from shared_schemas.config import OracleNoise
 
 
 @pytest.fixture(scope="module")
@@ -167,3 +169,39 @@ def test_tiny_training_and_evaluation(tiny_dataset: Path, tmp_path: Path) -> Non
     assert set(report["by_distance"]) == {"0-10m", "10-20m", "20m+"}
     assert set(report["by_condition"]) == {"fog", "clear", "night", "day"}
     assert sum(v["frames"] for v in report["by_distance"].values()) == 4
+
+
+def test_oracle_noise_from_an_evaluation_by_hand() -> None:
+    evaluation = {
+        "edge_jitter": 0.12,
+        "by_distance": {
+            "0-10m": {"detection_rate": 1.0},
+            "10-20m": {"detection_rate": 0.95},
+            "20m+": {"detection_rate": None},
+        },
+    }
+    assert oracle_noise(evaluation) == OracleNoise(
+        edge_jitter=0.12, miss_rate=[(5.0, 0.0), (15.0, 0.05)]
+    )
+
+
+def test_threshold_is_the_lowest_with_few_false_alarms() -> None:
+    rows = [
+        {"threshold": 0.05, "detection_rate": 0.999, "false_alarm_rate": 0.2},
+        {"threshold": 0.1, "detection_rate": 0.998, "false_alarm_rate": 0.04},
+        {"threshold": 0.2, "detection_rate": 0.99, "false_alarm_rate": 0.0},
+    ]
+    assert choose_threshold(rows) == 0.1
+    assert choose_threshold(rows, max_false_alarm=0.0) == 0.2
+    assert choose_threshold(rows[:1], max_false_alarm=0.0) == 0.05  # none passes: the highest
+
+
+def test_threshold_sweep_and_set_threshold(tiny_dataset: Path, tmp_path: Path) -> None:
+    path = tmp_path / "det.pt"
+    torch.manual_seed(0)
+    save_weights(path, CenterNet())
+    rows = threshold_sweep(path, tiny_dataset, "test", thresholds=(0.005, 0.5))
+    assert [r["threshold"] for r in rows] == [0.005, 0.5]
+    assert rows[1]["detection_rate"] <= rows[0]["detection_rate"]
+    set_threshold(path, 0.2)
+    assert load_weights(path).config.threshold == 0.2
