@@ -230,11 +230,11 @@ class Bridge:
                     setpoint = self.shaper.shape(action)
                     report.decisions += 1
             else:
-                report.stalled_ticks += 1
-                setpoint = self.shaper.zero()
                 if now - last_good > c.max_stall_s:
                     report.detail = f"no fresh box or telemetry for {now - last_good:.1f} s"
                     return "source_lost"
+                report.stalled_ticks += 1
+                setpoint = self.shaper.zero()
             forward, left, up, yaw_rate = setpoint
             ap.velocity(forward, -left, -up, -yaw_rate)
             tick += 1
