@@ -40,7 +40,7 @@ import torch
 
 from detector_service.client import DetectorClient
 from detector_service.local_server import LocalDetectorServer
-from detector_service.model import CenterNet, Detector, count_parameters, load_weights, save_weights
+from detector_service.model import CenterNet, Detector, load_weights, save_weights
 from detector_service.settings import DEFAULT_WEIGHTS
 
 SIZES = ((160, 120), (320, 240), (640, 480))
@@ -210,7 +210,7 @@ def main() -> None:
             "torch_threads": torch.get_num_threads(),
         },
         "weights": source,
-        "parameters": count_parameters(detector.model),
+        "parameters": detector.parameters,
         "in_process_per_frame": local,
         "http": http,
         "ratios": ratios,

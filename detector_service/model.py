@@ -135,6 +135,40 @@ class CenterNet(nn.Module):
         return out[:, :, : -(-height // stride), : -(-width // stride)]
 
 
+def fold_batchnorm(model: CenterNet) -> CenterNet:
+    """A copy for inference with every BatchNorm folded into the conv before it.
+
+    In eval mode a BatchNorm is a fixed per-channel scale and shift, so it can live
+    in the conv's weights and bias: the same outputs (to float rounding) with a
+    third fewer ops per frame, which matters at 160x120 where per-op overhead is a
+    large share of the ~2 ms.
+    """
+    folded = CenterNet(model.config)
+    folded.load_state_dict(model.state_dict())
+    folded.eval()
+    for block in folded.modules():
+        if not (isinstance(block, nn.Sequential) and len(block) == 3):
+            continue
+        conv, bn = block[0], block[1]
+        if not (isinstance(conv, nn.Conv2d) and isinstance(bn, nn.BatchNorm2d)):
+            continue
+        assert bn.running_var is not None and bn.running_mean is not None
+        scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
+        fused = nn.Conv2d(
+            conv.in_channels,
+            conv.out_channels,
+            conv.kernel_size,  # type: ignore[arg-type]
+            conv.stride,  # type: ignore[arg-type]
+            conv.padding,  # type: ignore[arg-type]
+            bias=True,
+        )
+        with torch.no_grad():
+            fused.weight.copy_(conv.weight * scale[:, None, None, None])
+            fused.bias.copy_(bn.bias - bn.running_mean * scale)  # type: ignore[union-attr]
+        block[0], block[1] = fused, nn.Identity()
+    return folded.eval()
+
+
 def count_parameters(model: nn.Module) -> int:
     return sum(p.numel() for p in model.parameters())
 
@@ -226,8 +260,10 @@ class Detector:
     """
 
     def __init__(self, model: CenterNet) -> None:
-        self.model = model.eval()
+        self.model = fold_batchnorm(model)
         self.config = model.config
+        self.parameters = count_parameters(model)
+        """Of the trained model (folding drops the BatchNorm parameters)."""
 
     @classmethod
     def from_file(cls, path: Path | str) -> Detector:

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from detector_service.model import Detection, Detector, count_parameters, load_weights
+from detector_service.model import Detection, Detector, load_weights
 from shared_schemas.detector import DetectedBox, DetectResponse, ModelInfo
 
 
@@ -40,7 +40,7 @@ class DetectorService:
         self.detector = detector
         self.model_info = ModelInfo(
             name=type(detector.model).__name__,
-            parameters=count_parameters(detector.model),
+            parameters=detector.parameters,
             weights=weights_name,
             weights_sha256=weights_sha256,
             train_size=detector.config.train_size,

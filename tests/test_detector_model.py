@@ -19,6 +19,7 @@ from detector_service.model import (
     WeightsError,
     count_parameters,
     decode,
+    fold_batchnorm,
     load_weights,
     save_weights,
 )
@@ -205,3 +206,21 @@ def test_threshold_sweep_and_set_threshold(tiny_dataset: Path, tmp_path: Path) -
     assert rows[1]["detection_rate"] <= rows[0]["detection_rate"]
     set_threshold(path, 0.2)
     assert load_weights(path).config.threshold == 0.2
+
+
+def test_batchnorm_folding_keeps_the_outputs() -> None:
+    torch.manual_seed(1)
+    model = CenterNet().eval()
+    for module in model.modules():  # trained-looking statistics, so folding matters
+        if isinstance(module, torch.nn.BatchNorm2d):
+            assert module.running_mean is not None and module.running_var is not None
+            module.running_mean.uniform_(-1.0, 1.0)
+            module.running_var.uniform_(0.5, 2.0)
+            module.weight.data.uniform_(0.5, 1.5)
+            module.bias.data.uniform_(-1.0, 1.0)
+    folded = fold_batchnorm(model)
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in folded.modules())
+    images = torch.randint(0, 256, (2, 3, 120, 160), dtype=torch.uint8)
+    with torch.inference_mode():
+        assert torch.allclose(model(images), folded(images), atol=1e-4)
+    assert Detector(model).parameters == count_parameters(model)
