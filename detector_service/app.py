@@ -9,9 +9,7 @@ sim (``shared_schemas.responses``) plus the one for ``ServiceError`` below.
 from __future__ import annotations
 
 import logging
-import re
 import time
-import uuid
 
 import orjson
 import torch
@@ -22,6 +20,7 @@ from detector_service.images import decode_body, decode_raw
 from detector_service.metrics import DetectorMetrics
 from detector_service.service import DetectorService
 from detector_service.settings import DetectorServerSettings
+from shared_schemas.auth import HEALTH_PATH, install_bearer_auth
 from shared_schemas.detector import (
     DETECTOR_CLASSES,
     IMAGE_TYPES,
@@ -33,6 +32,7 @@ from shared_schemas.detector import (
     DetectQuery,
 )
 from shared_schemas.openapi import DETECTOR_ROUTES, build_openapi
+from shared_schemas.request_ids import REQUEST_ID, REQUEST_ID_PATTERN, install_request_ids
 from shared_schemas.responses import (
     JSON,
     error_response,
@@ -45,9 +45,7 @@ from shared_schemas.version import PACKAGE_VERSION, PROTOCOL_VERSION
 
 log = logging.getLogger("chaser.detector")
 
-REQUEST_ID = "X-Request-ID"
-REQUEST_ID_PATTERN = re.compile(r"[A-Za-z0-9._:-]{1,128}")
-"""A caller's id is echoed only if it is this tame; otherwise the service makes one."""
+__all__ = ["REQUEST_ID", "REQUEST_ID_PATTERN", "create_app"]
 RAW_LAYOUT = "H x W x 3 uint8, row-major, R G B per pixel, no header; shape in the query"
 
 
@@ -74,15 +72,15 @@ def create_app(
     @app.before_request
     def _start() -> None:
         g.started = time.perf_counter()
-        given = request.headers.get(REQUEST_ID, "")
-        g.request_id = given if REQUEST_ID_PATTERN.fullmatch(given) else uuid.uuid4().hex
 
     @app.after_request
     def _record(response: Response) -> Response:
         rule = request.url_rule.rule if request.url_rule is not None else "unmatched"
         metrics.observe(rule, response.status_code, time.perf_counter() - g.get("started", 0.0))
-        response.headers[REQUEST_ID] = g.get("request_id", "")
         return response
+
+    install_request_ids(app)
+    install_bearer_auth(app, settings.token_value, public=(HEALTH_PATH,))
 
     @app.errorhandler(ServiceError)
     def _service_error(exc: ServiceError) -> Response:

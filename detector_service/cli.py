@@ -27,18 +27,32 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
     from detector_service.settings import DEFAULT_PORT, DetectorServerSettings
 
     defaults = DetectorServerSettings()
-    serve = sub.add_parser("serve", help="serve the detector over HTTP (gunicorn)")
-    serve.add_argument("--host", default=defaults.host, help="bind address (default loopback)")
-    serve.add_argument("--port", type=int, default=DEFAULT_PORT)
-    serve.add_argument("--weights", type=Path, default=defaults.weights, help="weights file")
-    serve.add_argument("--workers", type=int, default=defaults.workers, help="processes")
-    serve.add_argument("--threads", type=int, default=defaults.threads, help="per worker")
-    serve.add_argument(
-        "--torch-threads", type=int, default=defaults.torch_threads, help="per worker"
+    serve = sub.add_parser(
+        "serve",
+        help="serve the detector over HTTP (gunicorn)",
+        description="Flags beat the environment (CHASER_DETECTOR_HOST, CHASER_DETECTOR_PORT, "
+        "CHASER_DETECTOR_WEIGHTS, ..., CHASER_TOKEN), which beats the defaults.",
     )
-    serve.add_argument("--max-body", type=int, default=defaults.max_body_bytes, help="bytes")
-    serve.add_argument("--max-pixels", type=int, default=defaults.max_pixels, help="per image")
-    serve.add_argument("--max-batch", type=int, default=defaults.max_batch, help="frames")
+    serve.add_argument("--host", help=f"bind address (default {defaults.host}: loopback only)")
+    serve.add_argument("--port", type=int, help=f"default {DEFAULT_PORT}")
+    serve.add_argument("--weights", type=Path, help="weights file (default: the shipped ones)")
+    serve.add_argument("--workers", type=int, help=f"processes (default {defaults.workers})")
+    serve.add_argument("--threads", type=int, help=f"per worker (default {defaults.threads})")
+    serve.add_argument(
+        "--torch-threads", type=int, help=f"per worker (default {defaults.torch_threads})"
+    )
+    serve.add_argument("--max-body", type=int, help=f"bytes (default {defaults.max_body_bytes})")
+    serve.add_argument("--max-pixels", type=int, help=f"per image (default {defaults.max_pixels})")
+    serve.add_argument("--max-batch", type=int, help=f"frames (default {defaults.max_batch})")
+    serve.add_argument(
+        "--graceful-timeout", type=int, help="seconds in-flight requests get on SIGTERM"
+    )
+    serve.add_argument(
+        "--access-log",
+        action="store_true",
+        default=None,
+        help="log every request with its X-Request-ID (CHASER_DETECTOR_ACCESS_LOG)",
+    )
     serve.set_defaults(func=_serve)
 
     openapi = sub.add_parser("openapi", help="print the service's OpenAPI document")
@@ -64,17 +78,22 @@ def _serve(args: argparse.Namespace) -> int:
     from detector_service.serve import serve
     from detector_service.settings import DetectorServerSettings
 
+    flags = {
+        "host": args.host,
+        "port": args.port,
+        "weights": args.weights,
+        "workers": args.workers,
+        "threads": args.threads,
+        "torch_threads": args.torch_threads,
+        "max_body_bytes": args.max_body,
+        "max_pixels": args.max_pixels,
+        "max_batch": args.max_batch,
+        "graceful_timeout_s": args.graceful_timeout,
+        "access_log": args.access_log,
+    }
     try:
-        settings = DetectorServerSettings(
-            host=args.host,
-            port=args.port,
-            weights=args.weights,
-            workers=args.workers,
-            threads=args.threads,
-            torch_threads=args.torch_threads,
-            max_body_bytes=args.max_body,
-            max_pixels=args.max_pixels,
-            max_batch=args.max_batch,
+        settings = DetectorServerSettings.from_env(
+            {k: v for k, v in flags.items() if v is not None}
         )
         serve(settings)
     except (ValidationError, WeightsError) as exc:

@@ -12,6 +12,12 @@ server closed is reopened at once; a timeout is not retried (a slow server would
 only be slower). Then the client raises ``DetectorUnavailable``, as it does for
 any 5xx; a 4xx (the request's own fault) is a ``DetectorRequestError``.
 
+Every request carries the shared bearer token when there is one (the ``token``
+argument, by default ``CHASER_TOKEN`` from the environment, so a sim server's
+detector calls send the token the sim itself was given) and, when it is made while
+serving a request, that request's id (``X-Request-ID``), so the sim's and the
+detector's log lines of one step share an id.
+
 Thread safety: one instance serialises its calls on its one connection (a lock),
 so sharing it between threads is safe but not parallel; give each env its own
 client for concurrent frames. After a fork the child opens its own connection.
@@ -31,12 +37,14 @@ from typing import TypeVar
 import numpy as np
 from pydantic import BaseModel, ValidationError
 
+from shared_schemas.auth import auth_headers, resolve_token
 from shared_schemas.detector import (
     BatchDetectResponse,
     DetectedBox,
     DetectorInfo,
     DetectResponse,
 )
+from shared_schemas.request_ids import request_id_header
 from shared_schemas.sim import ErrorBody, Health
 from trainer_client.sim_client import RetryPolicy
 
@@ -88,7 +96,13 @@ def _threshold(threshold: float | None) -> str:
 class DetectorClient:
     """``DetectorClient("http://127.0.0.1:8200").detect(frame)`` → boxes in that frame's pixels."""
 
-    def __init__(self, url: str, timeout_s: float = 5.0, retry: RetryPolicy | None = None) -> None:
+    def __init__(
+        self,
+        url: str,
+        timeout_s: float = 5.0,
+        retry: RetryPolicy | None = None,
+        token: str | None = None,
+    ) -> None:
         parts = urllib.parse.urlsplit(url)
         if parts.scheme not in ("http", "https") or not parts.hostname:
             raise ValueError(f"expected http(s)://host:port, got {url!r}")
@@ -99,6 +113,7 @@ class DetectorClient:
         self._port = parts.port or (443 if self._https else 80)
         self.timeout_s = timeout_s
         self.retry = retry or RetryPolicy()
+        self._auth = auth_headers(resolve_token(token))
         self._conn: http.client.HTTPConnection | None = None
         self._pid = os.getpid()
         self._lock = threading.Lock()
@@ -130,6 +145,8 @@ class DetectorClient:
         Raises ``DetectorUnavailable`` when no answer came, or the answer was a 5xx.
         """
         headers = {"Content-Type": content_type} if content_type else {}
+        headers.update(self._auth)
+        headers.update(request_id_header())
         pauses = self.retry.pauses()
         reopened = False
         with self._lock:

@@ -7,6 +7,7 @@ gunicorn process answering over TCP), not an in-process test client.
 from __future__ import annotations
 
 import sys
+from collections.abc import Mapping
 from pathlib import Path
 
 from detector_service.client import DetectorClient, DetectorUnavailable
@@ -25,8 +26,9 @@ class LocalDetectorServer(LocalService):
         extra_args: list[str] | None = None,
         log_path: Path | None = None,
         port: int | None = None,
+        env: Mapping[str, str] | None = None,
     ) -> None:
-        super().__init__(extra_args, log_path, port)
+        super().__init__(extra_args, log_path, port, env)
         self.weights = weights
 
     def command(self) -> list[str]:

@@ -22,6 +22,7 @@ from gunicorn.app.base import BaseApplication
 
 from detector_service.model import load_weights
 from detector_service.settings import DetectorServerSettings
+from shared_schemas.request_ids import ACCESS_LOG_FORMAT, configure_logging
 
 
 def gunicorn_options(settings: DetectorServerSettings) -> dict[str, Any]:
@@ -32,8 +33,9 @@ def gunicorn_options(settings: DetectorServerSettings) -> dict[str, Any]:
         "threads": settings.threads,
         "keepalive": 75,  # the sim's detector mode holds one connection per env open
         "timeout": 60,
-        "graceful_timeout": 15,
-        "accesslog": None,
+        "graceful_timeout": settings.graceful_timeout_s,
+        "accesslog": "-" if settings.access_log else None,
+        "access_log_format": ACCESS_LOG_FORMAT,
         "loglevel": "info",
         # gunicorn's control socket is one path per user: a sim server beside us would clash.
         "control_socket_disable": True,
@@ -55,6 +57,7 @@ class DetectorGunicorn(BaseApplication):
 
     def load(self) -> Flask:
         if self._app is None:
+            configure_logging()
             self._app = self._factory()
         return self._app
 

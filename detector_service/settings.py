@@ -1,14 +1,28 @@
-"""How one detector service runs: address, processes, threads, limits, weights."""
+"""How one detector service runs: address, processes, threads, limits, weights, token.
+
+Every scalar field can also come from the environment (``shared_schemas.env_settings``):
+``CHASER_DETECTOR_<FIELD>`` (``CHASER_DETECTOR_HOST``, ``CHASER_DETECTOR_PORT``,
+``CHASER_DETECTOR_WEIGHTS``, ...) and the shared ``CHASER_TOKEN``.
+"""
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from pathlib import Path
+from typing import Any, Self
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, SecretStr
+
+from shared_schemas.auth import TOKEN_ENV
+from shared_schemas.env_settings import env_names, read_env
 
 DEFAULT_PORT = 8200
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "detector.pt"
 """The shipped weights, found beside the package whatever the working directory."""
+ENV_PREFIX = "CHASER_DETECTOR_"
+ENV_ALIASES = {"token": TOKEN_ENV}
+DEPLOY_FIELDS = ("host", "port", "token")
+"""What a deployment must set: where the service listens and its token."""
 
 
 class DetectorServerSettings(BaseModel):
@@ -33,3 +47,28 @@ class DetectorServerSettings(BaseModel):
         2048 * 2048, ge=64, description="largest width x height of one image (413 above)"
     )
     max_batch: int = Field(64, ge=1, le=1024, description="frames in one POST /v1/detect/batch")
+    token: SecretStr | None = Field(
+        None, description="shared bearer token required on every endpoint but /healthz"
+    )
+    graceful_timeout_s: int = Field(
+        15, ge=1, le=3600, description="on SIGTERM, seconds in-flight requests get to finish"
+    )
+    access_log: bool = Field(False, description="one log line per request, with its id")
+
+    @classmethod
+    def from_env(
+        cls, overrides: Mapping[str, Any] | None = None, environ: Mapping[str, str] | None = None
+    ) -> Self:
+        """Defaults, then ``CHASER_DETECTOR_*`` / ``CHASER_TOKEN``, then ``overrides``."""
+        fields = read_env(cls, ENV_PREFIX, ENV_ALIASES, environ)
+        fields.update(overrides or {})
+        return cls.model_validate(fields)
+
+    @classmethod
+    def env_names(cls) -> dict[str, str]:
+        """Field → the environment variable it is read from."""
+        return env_names(cls, ENV_PREFIX, ENV_ALIASES)
+
+    @property
+    def token_value(self) -> str | None:
+        return self.token.get_secret_value() if self.token else None

@@ -43,6 +43,7 @@ from shared_schemas.sim import (
 from shared_schemas.version import PROTOCOL_VERSION
 
 REF = "#/components/schemas/{model}"
+BEARER = "bearerToken"
 
 
 @dataclass(frozen=True)
@@ -62,13 +63,15 @@ class Route:
     alternatives: tuple[str, ...] = field(default=())
     body_types: tuple[str, ...] = ()
     """Media types of a binary request body (an image), for routes without a JSON ``request``."""
+    public: bool = False
+    """Open without the bearer token even when the service has one (``shared_schemas.auth``)."""
 
 
 ENV_ERRORS = (404, 422)
 BODY_ERRORS = (400, 413, 415, 422)
 
 SIM_ROUTES: tuple[Route, ...] = (
-    Route("get", "/healthz", "Liveness probe (never needs a token)", Health),
+    Route("get", "/healthz", "Liveness probe (never needs a token)", Health, public=True),
     Route("get", "/v1/info", "Version, scenarios, observation modes, limits", ServerInfo),
     Route("get", "/openapi.json", "This document", content="application/json"),
     Route("get", "/metrics", "Prometheus metrics", content="text/plain"),
@@ -151,7 +154,7 @@ SIM_ROUTES: tuple[Route, ...] = (
 
 
 DETECTOR_ROUTES: tuple[Route, ...] = (
-    Route("get", "/healthz", "Liveness probe (never needs a token)", Health),
+    Route("get", "/healthz", "Liveness probe (never needs a token)", Health, public=True),
     Route("get", "/v1/info", "Model, input types, classes, limits, version", DetectorInfo),
     Route("get", "/openapi.json", "This document", content="application/json"),
     Route("get", "/metrics", "Prometheus metrics", content="text/plain"),
@@ -231,7 +234,12 @@ def build_openapi(title: str, version: str, routes: tuple[Route, ...]) -> dict[s
                 "description": "ok",
                 "content": {t: {"schema": body} for t in types},
             }
-        for status in sorted(set(r.errors)):
+        errors = set(r.errors)
+        if not r.public:
+            # The token is optional per deployment: no security, or the bearer token.
+            op["security"] = [{}, {BEARER: []}]
+            errors.add(401)
+        for status in sorted(errors):
             responses[str(status)] = {
                 "description": "error",
                 "content": {"application/json": {"schema": _ref(ErrorBody)}},
@@ -242,7 +250,16 @@ def build_openapi(title: str, version: str, routes: tuple[Route, ...]) -> dict[s
         "openapi": "3.1.0",
         "info": {"title": title, "version": version, "x-protocol-version": PROTOCOL_VERSION},
         "paths": paths,
-        "components": {"schemas": schema.get("$defs", {})},
+        "components": {
+            "schemas": schema.get("$defs", {}),
+            "securitySchemes": {
+                BEARER: {
+                    "type": "http",
+                    "scheme": "bearer",
+                    "description": "CHASER_TOKEN, required when the service is given one",
+                }
+            },
+        },
     }
 
 

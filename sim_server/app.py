@@ -15,8 +15,10 @@ import orjson
 from flask import Flask, Response, current_app, g, request
 from pydantic import BaseModel
 
-from shared_schemas.config import EnvConfig, ScenarioName
+from shared_schemas.auth import HEALTH_PATH, install_bearer_auth
+from shared_schemas.config import DetectorLink, EnvConfig, ScenarioName
 from shared_schemas.openapi import SIM_ROUTES, build_openapi
+from shared_schemas.request_ids import install_request_ids
 from shared_schemas.responses import (
     JSON,
     error_response,
@@ -57,6 +59,7 @@ from sim_server.settings import SimServerSettings
 from sim_server.world import egl_available
 
 log = logging.getLogger("chaser.sim")
+DEFAULT_DETECTOR_URL = DetectorLink().url
 
 M = TypeVar("M", bound=BaseModel)
 
@@ -83,6 +86,20 @@ def describe(env_id: str, env: ChaseEnv) -> EnvCreated:
         action_space=action_space,
         protocol_version=PROTOCOL_VERSION,
     )
+
+
+def with_server_detector(config: EnvConfig, url: str | None) -> EnvConfig:
+    """The config with this server's detector URL where the client left the default.
+
+    A trainer need not know where the detector runs (on another host, behind a
+    Kubernetes Service): a sim server started with ``CHASER_DETECTOR_URL`` puts that
+    URL in every env whose ``detector.url`` is the schema's default (the loopback
+    detector, which the clients send when they name none). Any other URL is kept.
+    """
+    if url is None or config.detector.url != DEFAULT_DETECTOR_URL:
+        return config
+    link = config.detector.model_copy(update={"url": url})
+    return config.model_copy(update={"detector": link})
 
 
 def create_app(settings: SimServerSettings | None = None) -> Flask:
@@ -131,6 +148,9 @@ def create_app(settings: SimServerSettings | None = None) -> Flask:
         metrics.observe(rule, response.status_code, time.perf_counter() - g.get("started", 0.0))
         return response
 
+    install_request_ids(app)
+    install_bearer_auth(app, settings.token_value, public=(HEALTH_PATH,))
+
     @app.errorhandler(SimError)
     def _sim_error(exc: SimError) -> Response:
         return error_response(exc.code, str(exc), exc.status, [])
@@ -175,7 +195,7 @@ def create_app(settings: SimServerSettings | None = None) -> Flask:
 
     @app.post("/v1/envs")
     def create_env() -> Response:
-        config = parse_body(EnvConfig)
+        config = with_server_detector(parse_body(EnvConfig), settings.detector_url)
         slot = registry.create(config)
         return json_response(describe(slot.env_id, slot.env), 201)
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 from shared_schemas.openapi import SIM_ROUTES, build_openapi
@@ -15,15 +16,35 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
     sim = subparsers.add_parser("sim", help="the PyBullet sim server")
     sim_sub = sim.add_subparsers(dest="sim_command", required=True)
 
-    serve = sim_sub.add_parser("serve", help="serve envs over HTTP (gunicorn, one process)")
+    serve = sim_sub.add_parser(
+        "serve",
+        help="serve envs over HTTP (gunicorn, one process)",
+        description="Flags beat the environment (CHASER_SIM_HOST, CHASER_SIM_PORT, "
+        "CHASER_SIM_THREADS, ..., CHASER_TOKEN, CHASER_DETECTOR_URL), which beats the defaults.",
+    )
     defaults = SimServerSettings()
-    serve.add_argument("--host", default=defaults.host, help="bind address (default loopback)")
-    serve.add_argument("--port", type=int, default=DEFAULT_PORT)
-    serve.add_argument("--threads", type=int, default=defaults.threads)
-    serve.add_argument("--max-envs", type=int, default=defaults.max_envs)
-    serve.add_argument("--env-ttl", type=float, default=defaults.env_ttl_s, help="seconds")
-    serve.add_argument("--reap-interval", type=float, default=defaults.reap_interval_s)
-    serve.add_argument("--max-body", type=int, default=defaults.max_body_bytes, help="bytes")
+    serve.add_argument("--host", help=f"bind address (default {defaults.host}: loopback only)")
+    serve.add_argument("--port", type=int, help=f"default {DEFAULT_PORT}")
+    serve.add_argument("--threads", type=int, help=f"gunicorn threads (default {defaults.threads})")
+    serve.add_argument("--max-envs", type=int, help=f"default {defaults.max_envs}")
+    serve.add_argument("--env-ttl", type=float, help=f"seconds (default {defaults.env_ttl_s:g})")
+    serve.add_argument("--reap-interval", type=float, help="seconds")
+    serve.add_argument("--max-body", type=int, help=f"bytes (default {defaults.max_body_bytes})")
+    serve.add_argument(
+        "--detector-url",
+        help="detector service for envs in 'detector' mode that name none (CHASER_DETECTOR_URL)",
+    )
+    serve.add_argument(
+        "--graceful-timeout",
+        type=int,
+        help=f"seconds in-flight requests get on SIGTERM (default {defaults.graceful_timeout_s})",
+    )
+    serve.add_argument(
+        "--access-log",
+        action="store_true",
+        default=None,
+        help="log every request with its X-Request-ID (CHASER_SIM_ACCESS_LOG)",
+    )
     serve.add_argument(
         "--mavlink",
         action="append",
@@ -35,7 +56,7 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
     serve.add_argument(
         "--mavlink-env", metavar="FILE", help="EnvConfig JSON for those envs (fields override)"
     )
-    serve.add_argument("--mavlink-speedup", type=float, default=1.0, help="sim s per wall s")
+    serve.add_argument("--mavlink-speedup", type=float, help="sim s per wall s (default 1)")
     serve.add_argument("--mavlink-seed", type=int, help="seed of the vehicles' first episode")
     serve.add_argument(
         "--mavlink-host",
@@ -50,9 +71,11 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _serve(args: argparse.Namespace) -> int:
+    from pydantic import ValidationError
+
     from sim_server.serve import serve
 
-    fields: dict[str, object] = {
+    flags: dict[str, object] = {
         "host": args.host,
         "port": args.port,
         "threads": args.threads,
@@ -60,18 +83,26 @@ def _serve(args: argparse.Namespace) -> int:
         "env_ttl_s": args.env_ttl,
         "reap_interval_s": args.reap_interval,
         "max_body_bytes": args.max_body,
-        "mavlink": args.mavlink,
+        "detector_url": args.detector_url,
+        "graceful_timeout_s": args.graceful_timeout,
+        "access_log": args.access_log,
+        "mavlink": args.mavlink or None,
         "mavlink_speedup": args.mavlink_speedup,
         "mavlink_seed": args.mavlink_seed,
+        "mavlink_hosts": args.mavlink_host,
     }
+    fields = {k: v for k, v in flags.items() if v is not None}
     if args.mavlink_env:
         from sim_server.mavlink_vehicle import vehicle_env_config
 
         overrides = json.loads(Path(args.mavlink_env).read_text())
         fields["mavlink_env"] = vehicle_env_config(**overrides)
-    if args.mavlink_host:
-        fields["mavlink_hosts"] = args.mavlink_host
-    serve(SimServerSettings.model_validate(fields))
+    try:
+        settings = SimServerSettings.from_env(fields)
+    except ValidationError as exc:
+        print(f"chaser sim serve: {exc}", file=sys.stderr)
+        return 2
+    serve(settings)
     return 0
 
 

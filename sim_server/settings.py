@@ -1,13 +1,28 @@
-"""How one sim server process runs: address, threads, limits."""
+"""How one sim server process runs: address, threads, limits, token, detector.
+
+Every scalar field can also come from the environment (``shared_schemas.env_settings``):
+``CHASER_SIM_<FIELD>`` (``CHASER_SIM_HOST``, ``CHASER_SIM_PORT``, ``CHASER_SIM_THREADS``,
+...), plus the shared ``CHASER_TOKEN`` and ``CHASER_DETECTOR_URL``.
+"""
 
 from __future__ import annotations
 
-from pydantic import BaseModel, ConfigDict, Field
+from collections.abc import Mapping
+from typing import Any, Self
 
+from pydantic import BaseModel, ConfigDict, Field, SecretStr
+
+from shared_schemas.auth import TOKEN_ENV
 from shared_schemas.config import EnvConfig
+from shared_schemas.env_settings import env_names, read_env
 
 DEFAULT_PORT = 8100
 LOOPBACK_HOSTS = ("127.0.0.1", "localhost")
+ENV_PREFIX = "CHASER_SIM_"
+DETECTOR_URL_ENV = "CHASER_DETECTOR_URL"
+ENV_ALIASES = {"token": TOKEN_ENV, "detector_url": DETECTOR_URL_ENV}
+DEPLOY_FIELDS = ("host", "port", "token", "detector_url")
+"""What a deployment must set: where the server listens, its token, where its detector is."""
 
 
 class SimServerSettings(BaseModel):
@@ -38,3 +53,35 @@ class SimServerSettings(BaseModel):
         description="hosts a client may attach a vehicle link to over REST "
         "(POST /v1/envs/{id}/mavlink): loopback unless told otherwise",
     )
+    token: SecretStr | None = Field(
+        None, description="shared bearer token required on every endpoint but /healthz, /view"
+    )
+    detector_url: str | None = Field(
+        None,
+        max_length=2048,
+        pattern=r"^https?://[^\s/]+(/.*)?$",
+        description="detector service for envs in 'detector' mode whose config names none",
+    )
+    graceful_timeout_s: int = Field(
+        30, ge=1, le=3600, description="on SIGTERM, seconds in-flight requests get to finish"
+    )
+    access_log: bool = Field(False, description="one log line per request, with its id")
+
+    @classmethod
+    def from_env(
+        cls, overrides: Mapping[str, Any] | None = None, environ: Mapping[str, str] | None = None
+    ) -> Self:
+        """Defaults, then ``CHASER_SIM_*`` / ``CHASER_TOKEN`` / ``CHASER_DETECTOR_URL``,
+        then ``overrides`` (the command line's flags)."""
+        fields = read_env(cls, ENV_PREFIX, ENV_ALIASES, environ)
+        fields.update(overrides or {})
+        return cls.model_validate(fields)
+
+    @classmethod
+    def env_names(cls) -> dict[str, str]:
+        """Field → the environment variable it is read from."""
+        return env_names(cls, ENV_PREFIX, ENV_ALIASES)
+
+    @property
+    def token_value(self) -> str | None:
+        return self.token.get_secret_value() if self.token else None

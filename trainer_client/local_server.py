@@ -12,6 +12,7 @@ import socket
 import subprocess
 import sys
 import time
+from collections.abc import Mapping
 from pathlib import Path
 
 from trainer_client.sim_client import RetryPolicy, SimClient, SimUnavailable
@@ -40,11 +41,14 @@ class LocalService:
         extra_args: list[str] | None = None,
         log_path: Path | None = None,
         port: int | None = None,
+        env: Mapping[str, str] | None = None,
     ) -> None:
         self.port = port or free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         self.extra_args = extra_args or []
         self.log_path = log_path
+        self.env = dict(env or {})
+        """Variables added to this process's environment (``CHASER_TOKEN``, ...)."""
         self.process: subprocess.Popen[bytes] | None = None
 
     def command(self) -> list[str]:
@@ -58,7 +62,11 @@ class LocalService:
         log = open(self.log_path, "ab") if self.log_path else subprocess.DEVNULL  # noqa: SIM115
         # Its own process group, so ``kill`` takes gunicorn's workers down with the master.
         self.process = subprocess.Popen(
-            [*self.command(), *self.extra_args], stdout=log, stderr=log, start_new_session=True
+            [*self.command(), *self.extra_args],
+            stdout=log,
+            stderr=log,
+            start_new_session=True,
+            env={**os.environ, **self.env},
         )
         deadline = time.monotonic() + START_TIMEOUT_S
         while time.monotonic() < deadline:

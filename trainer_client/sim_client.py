@@ -12,6 +12,9 @@ an idle connection (its keep-alive timeout); a server that died in the middle of
 request has lost its envs anyway. Any other failure is not retried.
 When the retries run out the client raises ``SimUnavailable``, which the vector
 env turns into "move these envs to another server".
+
+Every request carries the shared bearer token when there is one: the ``token``
+argument, by default ``CHASER_TOKEN`` from the environment (``shared_schemas.auth``).
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ from typing import TypeVar
 
 from pydantic import BaseModel, Field, ValidationError
 
+from shared_schemas.auth import auth_headers, resolve_token
 from shared_schemas.config import EnvConfig, ScenarioName, Waypoint
 from shared_schemas.sim import (
     BatchStepItem,
@@ -80,8 +84,15 @@ class SimClientError(Exception):
 
 
 class SimClient:
+    """One sim server over one kept-alive connection; ``token=None`` reads ``CHASER_TOKEN``
+    (``""`` sends none)."""
+
     def __init__(
-        self, base_url: str, timeout_s: float = 30.0, retry: RetryPolicy | None = None
+        self,
+        base_url: str,
+        timeout_s: float = 30.0,
+        retry: RetryPolicy | None = None,
+        token: str | None = None,
     ) -> None:
         url = urllib.parse.urlsplit(base_url)
         if url.scheme != "http" or not url.hostname:
@@ -91,6 +102,7 @@ class SimClient:
         self.port = url.port or 80
         self.timeout_s = timeout_s
         self.retry = retry or RetryPolicy()
+        self._auth = auth_headers(resolve_token(token))
         self._conn: http.client.HTTPConnection | None = None
 
     def _connection(self) -> http.client.HTTPConnection:
@@ -107,6 +119,7 @@ class SimClient:
         or when the connection broke after the request may have been applied.
         """
         headers = {"Content-Type": content_type} if content_type else {}
+        headers.update(self._auth)
         pauses = self.retry.pauses()
         reopened = False
         while True:

@@ -1,0 +1,82 @@
+"""Request ids: one per request, echoed in ``X-Request-ID``, in every log line it causes.
+
+A caller may send its own id (a tame one is kept, anything else is replaced), so a
+trainer's or a proxy's id follows the request into the service's logs. The id of
+the request being served also sits in a context variable that outgoing calls read:
+the sim's calls to the detector carry the id of the step that made them, so one
+grep finds a slow step in both services' logs.
+"""
+
+from __future__ import annotations
+
+import contextvars
+import logging
+import re
+import sys
+import uuid
+
+from flask import Flask, Response, g, request
+
+REQUEST_ID = "X-Request-ID"
+REQUEST_ID_PATTERN = re.compile(r"[A-Za-z0-9._:-]{1,128}")
+"""A caller's id is echoed only if it is this tame; otherwise the service makes one."""
+NO_REQUEST = "-"
+LOG_FORMAT = "%(asctime)s [%(process)d] %(levelname)s %(name)s rid=%(request_id)s: %(message)s"
+ACCESS_LOG_FORMAT = '%(h)s "%(r)s" %(s)s %(b)s %(M)sms rid=%({x-request-id}o)s'
+"""gunicorn's access line, with the id the app put in the response header."""
+
+current_request_id: contextvars.ContextVar[str | None] = contextvars.ContextVar(
+    "chaser_request_id", default=None
+)
+
+
+def new_request_id() -> str:
+    return uuid.uuid4().hex
+
+
+def request_id_header() -> dict[str, str]:
+    """The header an outgoing call adds to carry the current request's id (if any)."""
+    rid = current_request_id.get()
+    return {REQUEST_ID: rid} if rid else {}
+
+
+def install_request_ids(app: Flask) -> None:
+    """Give every request of ``app`` an id; register this before any other hook."""
+
+    @app.before_request
+    def _assign() -> None:
+        given = request.headers.get(REQUEST_ID, "")
+        g.request_id = given if REQUEST_ID_PATTERN.fullmatch(given) else new_request_id()
+        g.request_id_token = current_request_id.set(g.request_id)
+
+    @app.after_request
+    def _echo(response: Response) -> Response:
+        response.headers[REQUEST_ID] = g.get("request_id", "")
+        return response
+
+    @app.teardown_request
+    def _forget(exc: BaseException | None) -> None:
+        token = g.pop("request_id_token", None)
+        if token is not None:
+            current_request_id.reset(token)
+
+
+class RequestIdFilter(logging.Filter):
+    """Adds ``request_id`` to every record (``-`` outside a request)."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        record.request_id = current_request_id.get() or NO_REQUEST
+        return True
+
+
+def configure_logging(logger_name: str = "chaser", level: int = logging.INFO) -> None:
+    """Send the project's log records to stderr with their request id (once per process)."""
+    logger = logging.getLogger(logger_name)
+    if any(isinstance(f, RequestIdFilter) for h in logger.handlers for f in h.filters):
+        return
+    handler = logging.StreamHandler(sys.stderr)
+    handler.addFilter(RequestIdFilter())
+    handler.setFormatter(logging.Formatter(LOG_FORMAT))
+    logger.addHandler(handler)
+    logger.setLevel(level)
+    logger.propagate = False
