@@ -25,7 +25,15 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
     train = subparsers.add_parser("train", help="train a DDPG policy against sim servers")
     train.add_argument(
         "--sim",
-        help="comma-separated sim server URLs; default: start one on loopback for the run",
+        help="comma-separated sim server URLs, or dns+http://NAME:PORT for every address "
+        "of NAME (compose replicas, a Kubernetes headless Service); default: CHASER_SIMS, "
+        "else start one on loopback for the run",
+    )
+    train.add_argument(
+        "--sims-min", type=int, help="wait for at least this many sims (CHASER_SIMS_MIN)"
+    )
+    train.add_argument(
+        "--sims-wait", type=float, help="seconds to wait for them (CHASER_SIMS_WAIT_S)"
     )
     train.add_argument("--envs", type=int, help="envs in total (default 4)")
     train.add_argument("--steps", type=int, help="env transitions (default 200000)")
@@ -126,9 +134,20 @@ def detector_url(spec: str | None, obs: str) -> Iterator[str | None]:
 
 
 def _train(args: argparse.Namespace) -> int:
+    from pydantic import ValidationError
+
+    from trainer_client.discovery import DiscoveryError, discover
+    from trainer_client.settings import TrainerSettings
     from trainer_client.training import RunExists, TrainConfig, run
 
-    base = json.loads(Path(args.config).read_text()) if args.config else {}
+    try:
+        env = TrainerSettings.from_env()
+    except ValidationError as exc:
+        print(f"chaser train: {exc}")
+        return 2
+    config_file = args.config or env.config
+    base = json.loads(Path(config_file).read_text()) if config_file else {}
+    base.update({k: str(v) if isinstance(v, Path) else v for k, v in env.run_fields().items()})
     flags = {
         "envs": args.envs,
         "steps": args.steps,
@@ -146,7 +165,20 @@ def _train(args: argparse.Namespace) -> int:
         base.setdefault("env", {})["oracle_noise"] = detector_noise().model_dump(mode="json")
     elif args.oracle_noise == "none":
         base.setdefault("env", {}).pop("oracle_noise", None)
-    with sim_urls(args.sim) as urls:
+    specs = split_list(args.sim) if args.sim else env.sims
+    found: list[str] = []
+    if specs:
+        try:
+            found = discover(
+                specs,
+                min_count=args.sims_min or env.sims_min,
+                wait_s=args.sims_wait if args.sims_wait is not None else env.sims_wait_s,
+            )
+        except DiscoveryError as exc:
+            print(f"chaser train: {exc}")
+            return 2
+        print(f"training against {len(found)} sim server(s): {', '.join(found)}")
+    with sim_urls(",".join(found) or None) as urls:
         config = TrainConfig.model_validate({**base, "sims": urls})
         try:
             summary = run(config, resume=args.resume)
