@@ -14,6 +14,11 @@ $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --disable-pip-version-check torch==2.13.0
 	$(BIN)/pip install --quiet --disable-pip-version-check -e '.[test]'
+	# MAVProxy, the ground station the MAVLink tests fly against, without its GUI
+	# extras: its declared opencv-python would replace the headless OpenCV with a
+	# build that needs libGL, and vtk alone is ~100 MB.
+	$(BIN)/pip install --quiet --disable-pip-version-check --no-deps 'mavproxy>=1.8'
+	$(BIN)/pip install --quiet --disable-pip-version-check pyserial defusedxml pynmeagps
 	touch $(STAMP)
 
 # The main job: evaluate the shipped policy and the PID on every scenario, write the
