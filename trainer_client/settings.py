@@ -5,7 +5,8 @@ The trainer's container is configured like the services (``shared_schemas.env_se
 name, see ``trainer_client.discovery``), ``CHASER_SIMS_MIN`` and ``CHASER_SIMS_WAIT_S``
 (how many to wait for, how long), ``CHASER_TOKEN`` (read by the clients themselves),
 and ``CHASER_TRAIN_<FIELD>`` for the run: ``CHASER_TRAIN_ENVS``, ``CHASER_TRAIN_STEPS``,
-``CHASER_TRAIN_OUT``, ``CHASER_TRAIN_SEED``, ``CHASER_TRAIN_CONFIG``. Flags beat the
+``CHASER_TRAIN_OUT``, ``CHASER_TRAIN_SEED``, ``CHASER_TRAIN_DEVICE``, ``CHASER_TRAIN_THREADS``,
+``CHASER_TRAIN_CONFIG``. Flags beat the
 environment, which beats ``--config`` and the defaults.
 """
 
@@ -47,6 +48,8 @@ class TrainerSettings(BaseModel):
     steps: int | None = Field(None, ge=1)
     out: Path | None = None
     seed: int | None = Field(None, ge=0)
+    device: str | None = Field(None, description="torch device: cpu, or cuda in the CUDA image")
+    threads: int | None = Field(None, ge=1, le=256, description="torch CPU threads")
     config: Path | None = Field(None, description="a TrainConfig JSON file")
 
     @classmethod
@@ -59,5 +62,12 @@ class TrainerSettings(BaseModel):
 
     def run_fields(self) -> dict[str, Any]:
         """The TrainConfig fields this environment sets."""
-        fields = {"envs": self.envs, "steps": self.steps, "out": self.out, "seed": self.seed}
+        fields = {
+            "envs": self.envs,
+            "steps": self.steps,
+            "out": self.out,
+            "seed": self.seed,
+            "device": self.device,
+            "threads": self.threads,
+        }
         return {k: v for k, v in fields.items() if v is not None}
