@@ -41,6 +41,7 @@ from shared_schemas.sim import (
     VehicleStatus,
 )
 from shared_schemas.version import PROTOCOL_VERSION
+from shared_schemas.view import ViewSnapshot
 
 REF = "#/components/schemas/{model}"
 BEARER = "bearerToken"
@@ -150,6 +151,15 @@ SIM_ROUTES: tuple[Route, ...] = (
         errors=(404,),
     ),
     Route("get", "/v1/mavlink", "Every MAVLink vehicle of this server", VehicleList),
+    Route(
+        "get",
+        "/view",
+        "Live view page: every env's camera with its boxes and reward terms "
+        "(static; it sends the token itself)",
+        content="text/html",
+        public=True,
+    ),
+    Route("get", "/v1/view", "Each env's latest step, for the live view", ViewSnapshot),
 )
 
 

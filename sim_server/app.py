@@ -42,6 +42,7 @@ from shared_schemas.sim import (
     VehicleList,
 )
 from shared_schemas.version import PACKAGE_VERSION, PROTOCOL_VERSION
+from shared_schemas.view import ViewSnapshot
 from sim_server.env import ChaseEnv
 from sim_server.errors import (
     DetectorUnavailable,
@@ -56,6 +57,7 @@ from sim_server.mavlink_vehicle import VehicleBusy, VehicleConfig, VehicleTable,
 from sim_server.metrics import SimMetrics
 from sim_server.registry import EnvRegistry, Reaper
 from sim_server.settings import SimServerSettings
+from sim_server.view import VIEW_PATH, LiveView, page
 from sim_server.world import egl_available
 
 log = logging.getLogger("chaser.sim")
@@ -114,6 +116,7 @@ def create_app(settings: SimServerSettings | None = None) -> Flask:
     app.extensions["chaser_reaper"] = reaper
     vehicles = VehicleTable()
     app.extensions["chaser_vehicles"] = vehicles
+    view = LiveView()
 
     def attach(env_id: str, url: str, speedup: float, seed: int | None) -> None:
         config = VehicleConfig(url=url, speedup=speedup, seed=seed)
@@ -149,7 +152,7 @@ def create_app(settings: SimServerSettings | None = None) -> Flask:
         return response
 
     install_request_ids(app)
-    install_bearer_auth(app, settings.token_value, public=(HEALTH_PATH,))
+    install_bearer_auth(app, settings.token_value, public=(HEALTH_PATH, VIEW_PATH))
 
     @app.errorhandler(SimError)
     def _sim_error(exc: SimError) -> Response:
@@ -211,6 +214,7 @@ def create_app(settings: SimServerSettings | None = None) -> Flask:
     @app.delete("/v1/envs/<env_id>")
     def delete_env(env_id: str) -> Response:
         registry.delete(env_id)
+        view.forget(env_id)
         vehicles.detach(env_id)
         return Response(status=204)
 
@@ -219,6 +223,7 @@ def create_app(settings: SimServerSettings | None = None) -> Flask:
         body = parse_body(ResetRequest)
         with registry.use(env_id) as env:
             result = env.reset_wire(body.seed, body.scenario, body.waypoints)
+            view.record(env_id, env.config, result)
         metrics.episodes.inc()
         return json_response(result)
 
@@ -228,6 +233,7 @@ def create_app(settings: SimServerSettings | None = None) -> Flask:
         refuse_if_flown(env_id)
         with registry.use(env_id) as env:
             result = env.step_wire(body.action)
+            view.record(env_id, env.config, result)
         metrics.steps.inc()
         return json_response(result)
 
@@ -263,6 +269,8 @@ def create_app(settings: SimServerSettings | None = None) -> Flask:
                 for env in envs:
                     env.end_episode()
                 raise
+            for result, env in zip(results, envs, strict=True):
+                view.record(result.env_id, env.config, result)
         metrics.steps.inc(len(results))
         return json_response(BatchStepResponse.model_construct(results=results))
 
@@ -278,6 +286,23 @@ def create_app(settings: SimServerSettings | None = None) -> Flask:
         if query.boxes and box is not None:
             rgb = draw_box(rgb, box, TRUE_BOX_BGR)
         return Response(encode(rgb, query.format), mimetype=MEDIA_TYPES[query.format])
+
+    # ---- live view ------------------------------------------------------------------------
+
+    @app.get(VIEW_PATH)
+    def view_page() -> Response:
+        response = Response(page(), mimetype="text/html")
+        response.headers["Content-Security-Policy"] = (
+            "default-src 'self'; img-src 'self' blob:; style-src 'unsafe-inline'; "
+            "script-src 'unsafe-inline'"
+        )
+        response.headers["Cache-Control"] = "no-store"
+        return response
+
+    @app.get("/v1/view")
+    def view_state() -> Response:
+        snapshot: ViewSnapshot = view.snapshot(s.env_id for s in registry.summaries())
+        return json_response(snapshot)
 
     # ---- MAVLink vehicles ----------------------------------------------------------------
 

@@ -280,6 +280,7 @@ def test_the_files_the_images_copy_build_the_package(tmp_path: Path) -> None:
         "chaser/healthcheck.py",
         "sim_server/assets/quadrotor.urdf",
         "sim_server/assets/airframe.json",
+        "sim_server/assets/view.html",
         "trainer_client/policies/shipped.pt",
     ):
         assert needed in names, f"the image would lack {needed}"
