@@ -54,7 +54,9 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
     ev = subparsers.add_parser("eval", help="evaluate a policy (and the PID) on the scenarios")
     ev.add_argument("--policy", default="shipped", help="policy.pt, a run dir, shipped, or pid")
     ev.add_argument("--compare", help="a second controller to fly the same episodes (pid)")
-    ev.add_argument("--sim", help="comma-separated sim server URLs; default: start one")
+    ev.add_argument(
+        "--sim", help="comma-separated sim server URLs or dns+http://NAME:PORT; default: start one"
+    )
     ev.add_argument("--obs", default="oracle", choices=["oracle", "detector"])
     ev.add_argument(
         "--detector",
@@ -108,9 +110,11 @@ def split_list(spec: str) -> list[str]:
 
 @contextlib.contextmanager
 def sim_urls(spec: str | None) -> Iterator[list[str]]:
-    """The given URLs, or one local sim server for as long as the block runs."""
+    """The given URLs (``dns+http://NAME:PORT`` expanded), or one local sim server meanwhile."""
     if spec:
-        yield split_list(spec)
+        from trainer_client.discovery import discover
+
+        yield discover(split_list(spec))
         return
     from trainer_client.local_server import LocalSimServer
 
