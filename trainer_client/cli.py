@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import sys
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -181,7 +182,7 @@ def _train(args: argparse.Namespace) -> int:
         except DiscoveryError as exc:
             print(f"chaser train: {exc}")
             return 2
-        print(f"training against {len(found)} sim server(s): {', '.join(found)}")
+        print(f"training against {len(found)} sim server(s): {', '.join(found)}", file=sys.stderr)
     with sim_urls(",".join(found) or None) as urls:
         config = TrainConfig.model_validate({**base, "sims": urls})
         try:
