@@ -15,6 +15,8 @@ env turns into "move these envs to another server".
 
 Every request carries the shared bearer token when there is one: the ``token``
 argument, by default ``CHASER_TOKEN`` from the environment (``shared_schemas.auth``).
+``https://`` URLs (a TLS reverse proxy in front of a server on another host) are
+verified against the system's CAs, or ``SSL_CERT_FILE`` for a private CA.
 """
 
 from __future__ import annotations
@@ -95,11 +97,14 @@ class SimClient:
         token: str | None = None,
     ) -> None:
         url = urllib.parse.urlsplit(base_url)
-        if url.scheme != "http" or not url.hostname:
-            raise ValueError(f"expected http://host:port, got {base_url!r}")
+        if url.scheme not in ("http", "https") or not url.hostname:
+            raise ValueError(f"expected http(s)://host:port, got {base_url!r}")
         self.base_url = base_url.rstrip("/")
         self.host = url.hostname
-        self.port = url.port or 80
+        self.https = url.scheme == "https"
+        self.port = url.port or (443 if self.https else 80)
+        self.prefix = url.path.rstrip("/")
+        """A path before every route: a server behind a proxy at https://host/sim1/."""
         self.timeout_s = timeout_s
         self.retry = retry or RetryPolicy()
         self._auth = auth_headers(resolve_token(token))
@@ -107,7 +112,8 @@ class SimClient:
 
     def _connection(self) -> http.client.HTTPConnection:
         if self._conn is None:
-            self._conn = http.client.HTTPConnection(self.host, self.port, timeout=self.timeout_s)
+            kind = http.client.HTTPSConnection if self.https else http.client.HTTPConnection
+            self._conn = kind(self.host, self.port, timeout=self.timeout_s)
         return self._conn
 
     def request(
@@ -125,7 +131,7 @@ class SimClient:
         while True:
             conn = self._connection()
             try:
-                conn.request(method, path, body=body, headers=headers)
+                conn.request(method, self.prefix + path, body=body, headers=headers)
                 response = conn.getresponse()
                 data = response.read()
             except RECONNECT_ERRORS as exc:
