@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: venv demo test lint unit bench policy detector clean
+.PHONY: venv demo test lint unit fuzz bench policy detector clean
 
 venv: $(STAMP)
 
@@ -35,6 +35,13 @@ unit: venv
 	$(BIN)/pytest -q
 
 test: lint unit
+
+# schemathesis against each service's /openapi.json: 1000 generated requests per service
+# (the default test run sends 100) with a fresh seed each time; zero 5xx is the bar.
+FUZZ_REQUESTS ?= 1000
+FUZZ_SEED ?= $(shell date +%s)
+fuzz: venv
+	CHASER_FUZZ_REQUESTS=$(FUZZ_REQUESTS) CHASER_FUZZ_SEED=$(FUZZ_SEED) $(BIN)/pytest -q -s tests/test_fuzz.py
 
 bench: venv
 	$(BIN)/python bench/sim_throughput.py

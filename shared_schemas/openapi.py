@@ -218,7 +218,8 @@ def build_openapi(title: str, version: str, routes: tuple[Route, ...]) -> dict[s
             op["parameters"] = params
         if r.request is not None:
             op["requestBody"] = {
-                "required": False,
+                # An empty body reads as ``{}``: optional exactly when every field is.
+                "required": any(f.is_required() for f in r.request.model_fields.values()),
                 "content": {"application/json": {"schema": _ref(r.request)}},
             }
         elif r.body_types:

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 from typing import Annotated, Literal
 
-from pydantic import Field
+from pydantic import AfterValidator, Field
 
 from shared_schemas.config import (
     EnvConfig,
@@ -276,13 +276,27 @@ class ErrorBody(WireModel):
 
 # ---- MAVLink vehicle endpoint (``/v1/envs/{id}/mavlink``) ---------------------------------
 
-LINK_PATTERN = r"^(udpout|udpin|tcpin):[A-Za-z0-9.\-]{1,253}:[0-9]{1,5}$"
+PORT_PATTERN = r"(6553[0-5]|655[0-2][0-9]|65[0-4][0-9]{2}|6[0-4][0-9]{3}|[1-5][0-9]{4}|[0-9]{1,4})"
+"""0-65535 as a regex, so the OpenAPI document says what the server takes."""
+LINK_PATTERN = rf"^(udpout|udpin|tcpin):[A-Za-z0-9.\-]{{1,253}}:{PORT_PATTERN}$"
+
+
+def check_link(url: str) -> str:
+    """A ``udpout`` link sends to its port, so it needs a real one (0 only picks a port
+    to listen on). Checked here so the answer is a 422 naming ``url``."""
+    scheme, _, port = url.split(":")
+    if scheme == "udpout" and int(port) == 0:
+        raise ValueError("udpout needs the port of the ground station to send to, not 0")
+    return url
+
+
+LinkUrl = Annotated[str, AfterValidator(check_link)]
 
 
 class VehicleAttach(WireModel):
     """Body of ``POST /v1/envs/{id}/mavlink``: make this env's chaser a MAVLink vehicle."""
 
-    url: str = Field(
+    url: LinkUrl = Field(
         "udpin:127.0.0.1:0",
         pattern=LINK_PATTERN,
         description="the vehicle's end of the link: udpout:HOST:PORT (send to a ground "
@@ -290,7 +304,11 @@ class VehicleAttach(WireModel):
         "one, which the answer's url names); the host must be one the server allows",
     )
     speedup: FiniteFloat = Field(
-        1.0, gt=0.0, le=20.0, description="simulated seconds per wall-clock second"
+        1.0,
+        ge=0.01,
+        le=20.0,
+        description="simulated seconds per wall-clock second (at 0.01 a 0.1 s step takes "
+        "10 s of wall clock; slower is no vehicle at all)",
     )
     seed: int | None = Field(
         None, ge=0, le=2**63 - 1, description="seed of the episode started if the env has none"

@@ -97,6 +97,11 @@ class VehicleLink:
                 else:
                     host = socket.gethostbyname(a.host)
                     self._udp_peers[(host, a.port)] = float("inf")  # fixed: never expires
+            sock = self._listen or self._udp
+            assert sock is not None
+            # Kept, not asked for later: a vehicle that failed has closed its socket, and
+            # its status (which names this port) must still answer.
+            self._bound_port = int(sock.getsockname()[1])
         except OSError as exc:
             self.close()
             raise LinkError(f"link {url!r}: {exc}") from exc
@@ -104,9 +109,7 @@ class VehicleLink:
     @property
     def bound_port(self) -> int:
         """The local port (useful after asking for port 0)."""
-        sock = self._listen or self._udp
-        assert sock is not None
-        return int(sock.getsockname()[1])
+        return self._bound_port
 
     @property
     def bound_url(self) -> str:
