@@ -13,6 +13,7 @@ import os
 import shutil
 import signal
 import subprocess
+import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -91,18 +92,15 @@ def proxy(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, Path]
         )
         try:
             url = f"https://localhost:{port}/sim1"
+            trust = {**os.environ, "SSL_CERT_FILE": str(root / "cert.pem")}
             for _ in range(100):  # ~10 s at most
                 if nginx.poll() is not None:
                     pytest.fail(f"nginx exited: {(root / 'nginx.out').read_text()}")
-                with SimClient(url, timeout_s=2, token="") as probe:
-                    try:
-                        os.environ["SSL_CERT_FILE"] = str(root / "cert.pem")
-                        probe.health()
-                        break
-                    except SimUnavailable:
-                        time.sleep(0.1)
-                    finally:
-                        os.environ.pop("SSL_CERT_FILE", None)
+                if _answers(url, trust):
+                    break
+                time.sleep(0.1)
+            else:
+                pytest.fail("nginx never answered")
             yield url, root
         finally:
             os.killpg(nginx.pid, signal.SIGTERM)
@@ -111,6 +109,19 @@ def proxy(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, Path]
             except subprocess.TimeoutExpired:
                 os.killpg(nginx.pid, signal.SIGKILL)
                 nginx.wait(timeout=5)
+
+
+def _answers(url: str, env: dict[str, str]) -> bool:
+    """A health request through the proxy, from a child that trusts the certificate."""
+    probe = (
+        "import sys; from trainer_client.sim_client import SimClient, SimUnavailable\n"
+        "try:\n    SimClient(sys.argv[1], timeout_s=2, token='').health()\n"
+        "except SimUnavailable:\n    sys.exit(1)\n"
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", probe, url], env=env, capture_output=True, timeout=30, check=False
+    )
+    return done.returncode == 0
 
 
 def test_the_trainer_client_trains_through_the_tls_proxy(
