@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: venv demo test lint unit fuzz bench policy detector clean
+.PHONY: venv demo test lint unit fuzz bench bench-scaling images policy detector clean
 
 venv: $(STAMP)
 
@@ -47,6 +47,17 @@ bench: venv
 	$(BIN)/python bench/sim_throughput.py
 	$(BIN)/python bench/trainer_throughput.py
 	$(BIN)/python bench/detector.py
+
+# Aggregate env steps/s with 1, 2 and 4 sim servers, oracle and vision (about 3 min).
+bench-scaling: venv
+	$(BIN)/python bench/scaling.py
+
+# The three images (needs a Docker engine); TORCH_INDEX=.../whl/cu128 for a CUDA trainer.
+TORCH_INDEX ?= https://download.pytorch.org/whl/cpu
+images:
+	docker build -f docker/sim.Dockerfile -t chaser-sim .
+	docker build -f docker/detector.Dockerfile -t chaser-detector .
+	docker build -f docker/trainer.Dockerfile --build-arg TORCH_INDEX=$(TORCH_INDEX) -t chaser-trainer .
 
 # Train the shipped policy from scratch (about 25 min on 2 cores), pick its best
 # snapshot on validation seeds (about 6 min), and ship that.
