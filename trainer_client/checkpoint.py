@@ -8,10 +8,11 @@ and the error names the path.
 
 from __future__ import annotations
 
+import errno
 import os
 import pickle
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO, cast
 
 import torch
 
@@ -20,19 +21,48 @@ class CheckpointError(Exception):
     """A checkpoint could not be written or read."""
 
 
+class _WriteAll:
+    """An unbuffered file whose ``write`` writes every byte or raises the ``OSError``.
+
+    Why: when the disk fills in the middle of a write, ``write(2)`` first writes what
+    fits and returns the short count; only the next call fails with ENOSPC (or EFBIG).
+    torch.save ignores short counts and reports a RuntimeError about zip positions
+    instead, so a full disk would read as a torch bug. Writing the rest here reaches
+    the real error, which ``CheckpointError`` then names.
+    """
+
+    def __init__(self, raw: BinaryIO) -> None:
+        self._raw = raw
+
+    def write(self, data: Any) -> int:
+        view = memoryview(data).cast("B")
+        done = 0
+        while done < len(view):
+            written = self._raw.write(view[done:])
+            if not written:
+                raise OSError(errno.EIO, "the file accepted no bytes")
+            done += written
+        return done
+
+    def flush(self) -> None:
+        self._raw.flush()
+
+
 def save_atomic(obj: Any, path: Path) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     try:
-        with open(tmp, "wb") as f:
-            torch.save(obj, f)
-            f.flush()
+        with open(tmp, "wb", buffering=0) as f:
+            torch.save(obj, cast(BinaryIO, _WriteAll(f)))  # torch calls only write, flush
             os.fsync(f.fileno())
         os.replace(tmp, path)
-    except OSError as exc:
+    except (OSError, RuntimeError) as exc:
         tmp.unlink(missing_ok=True)
-        raise CheckpointError(f"could not write checkpoint {path}: {exc}") from exc
+        # torch re-raises a failed write as a RuntimeError once its zip trailer fails
+        # too; the OSError it met first (ENOSPC, EFBIG) is the one to report.
+        reason = exc.__context__ if isinstance(exc.__context__, OSError) else exc
+        raise CheckpointError(f"could not write checkpoint {path}: {reason}") from exc
     dir_fd = os.open(path.parent, os.O_RDONLY)
     try:
         os.fsync(dir_fd)

@@ -141,6 +141,7 @@ def detector_url(spec: str | None, obs: str) -> Iterator[str | None]:
 def _train(args: argparse.Namespace) -> int:
     from pydantic import ValidationError
 
+    from trainer_client.checkpoint import CheckpointError
     from trainer_client.discovery import DiscoveryError, discover
     from trainer_client.settings import TrainerSettings
     from trainer_client.training import RunExists, TrainConfig, run
@@ -190,6 +191,13 @@ def _train(args: argparse.Namespace) -> int:
         except RunExists as exc:
             print(f"chaser train: {exc}")
             return 2
+        except CheckpointError as exc:  # a full disk: say so; what is on disk is whole
+            print(
+                f"chaser train: {exc}; that file keeps its previous version (writes are "
+                "atomic): free some space and rerun with --resume",
+                file=sys.stderr,
+            )
+            return 1
     print(json.dumps(summary, indent=2))
     return 0
 
