@@ -47,6 +47,7 @@ bench: venv
 	$(BIN)/python bench/sim_throughput.py
 	$(BIN)/python bench/trainer_throughput.py
 	$(BIN)/python bench/detector.py
+	$(BIN)/python bench/load.py
 
 # Aggregate env steps/s with 1, 2 and 4 sim servers, oracle and vision (about 3 min).
 bench-scaling: venv
