@@ -77,6 +77,13 @@ class TrainDetectorConfig(BaseModel):
     max_steps: int | None = Field(None, ge=1, description="stop after this many steps")
     size_weight: float = Field(1.0, ge=0.0, description="L1 weight of the log-size loss")
     offset_weight: float = Field(1.0, ge=0.0, description="L1 weight of the offset loss")
+    iou_weight: float = Field(
+        0.0,
+        ge=0.0,
+        description="weight of a GIoU loss on the box decoded at each centre: the size "
+        "and offset L1s do not see that a 1 px error halves the IoU of a 3 px box",
+    )
+    init: Path | None = Field(None, description="start from these weights (fine-tuning)")
     flip_prob: float = Field(0.5, ge=0.0, le=1.0)
     crop: tuple[int, int] | None = Field(
         (160, 120),
@@ -135,13 +142,46 @@ def make_targets(
     }
 
 
+def _centre_boxes(values: torch.Tensor, stride: int) -> torch.Tensor:
+    """(K, 4) of log w, log h, offset x, offset y → boxes in pixels from the cell corner."""
+    w = torch.exp(values[:, 0].clamp(max=8.0))
+    h = torch.exp(values[:, 1].clamp(max=8.0))
+    cx, cy = values[:, 2] * stride, values[:, 3] * stride
+    return torch.stack([cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2], dim=1)
+
+
+def giou_loss(
+    outputs: torch.Tensor, targets: dict[str, torch.Tensor], stride: int = 4
+) -> torch.Tensor:
+    """Mean 1 - GIoU of the predicted and true boxes at the centre cells."""
+    centres = targets["mask"][:, 0] > 0
+    if not bool(centres.any()):
+        return outputs.sum() * 0.0
+    pred = _centre_boxes(outputs[:, 1:5].permute(0, 2, 3, 1)[centres], stride)
+    truth = torch.cat([targets["size"], targets["offset"]], dim=1).permute(0, 2, 3, 1)
+    true = _centre_boxes(truth[centres], stride)
+    lo, hi = torch.maximum(pred[:, :2], true[:, :2]), torch.minimum(pred[:, 2:], true[:, 2:])
+    inter = (hi - lo).clamp(min=0).prod(dim=1)
+    area_p = (pred[:, 2:] - pred[:, :2]).prod(dim=1)
+    area_t = (true[:, 2:] - true[:, :2]).prod(dim=1)
+    union = area_p + area_t - inter
+    hull = (torch.maximum(pred[:, 2:], true[:, 2:]) - torch.minimum(pred[:, :2], true[:, :2])).prod(
+        dim=1
+    )
+    giou = inter / union.clamp(min=1e-6) - (hull - union) / hull.clamp(min=1e-6)
+    return (1.0 - giou).mean()
+
+
 def detection_loss(
     outputs: torch.Tensor,
     targets: dict[str, torch.Tensor],
     size_weight: float = 1.0,
     offset_weight: float = 1.0,
+    iou_weight: float = 0.0,
+    stride: int = 4,
 ) -> dict[str, torch.Tensor]:
-    """Penalty-reduced focal loss (alpha 2, beta 4) + L1 at centres, per positive."""
+    """Penalty-reduced focal loss (alpha 2, beta 4) + L1 at centres, per positive,
+    plus ``iou_weight`` x GIoU at centres."""
     pred = torch.sigmoid(outputs[:, 0:1]).clamp(1e-4, 1 - 1e-4)
     gt = targets["heatmap"]
     pos = gt.eq(1.0).float()
@@ -155,7 +195,9 @@ def detection_loss(
     size = (F.l1_loss(outputs[:, 1:3], targets["size"], reduction="none") * mask).sum() / n_mask
     off = (F.l1_loss(outputs[:, 3:5], targets["offset"], reduction="none") * mask).sum() / n_mask
     total = heat + size_weight * size + offset_weight * off
-    return {"loss": total, "heatmap": heat, "size": size, "offset": off}
+    box = giou_loss(outputs, targets, stride) if iou_weight > 0 else total.new_zeros(())
+    total = total + iou_weight * box
+    return {"loss": total, "heatmap": heat, "size": size, "offset": off, "giou": box}
 
 
 # ---- data ---------------------------------------------------------------------------------
@@ -301,6 +343,8 @@ def train(config: TrainDetectorConfig) -> dict[str, Any]:
     torch.manual_seed(config.seed)
     torch.set_num_threads(config.threads)
     model = CenterNet(config.model)
+    if config.init is not None:
+        model.load_state_dict(load_weights(config.init).state_dict())
     dataset = YoloDataset(
         config.data,
         "train",
@@ -335,7 +379,14 @@ def train(config: TrainDetectorConfig) -> dict[str, Any]:
         running, batches = 0.0, 0
         for batch in loader:
             outputs = model(batch["image"])
-            losses = detection_loss(outputs, batch, config.size_weight, config.offset_weight)
+            losses = detection_loss(
+                outputs,
+                batch,
+                config.size_weight,
+                config.offset_weight,
+                config.iou_weight,
+                config.model.stride,
+            )
             optimiser.zero_grad(set_to_none=True)
             losses["loss"].backward()
             optimiser.step()
@@ -538,6 +589,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=int, default=d.threads)
     parser.add_argument("--max-minutes", type=float, default=d.max_minutes)
     parser.add_argument("--max-steps", type=int, default=None)
+    parser.add_argument("--iou-weight", type=float, default=d.iou_weight, help="GIoU loss")
+    parser.add_argument("--init", type=Path, default=None, help="fine-tune these weights")
     parser.add_argument("--eval-split", default="test", help="split evaluated after training")
 
 
@@ -552,6 +605,8 @@ def run(args: argparse.Namespace) -> int:
         threads=args.threads,
         max_minutes=args.max_minutes,
         max_steps=args.max_steps,
+        iou_weight=args.iou_weight,
+        init=args.init,
     )
     summary = train(config)
     summary.pop("step_losses")

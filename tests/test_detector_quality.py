@@ -1,0 +1,112 @@
+"""The shipped detector weights: their card, and how well they see on fresh frames.
+
+The frames here are generated on the spot from seeds no dataset the weights were
+trained, validated or tested on ever used, so these numbers are an honest re-check
+of the model card, not a copy of it.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from detector_service.card import SHIPPED_CARD, SHIPPED_WEIGHTS, detector_noise, oracle_noise
+from detector_service.dataset import DatasetConfig, generate
+from detector_service.local_server import LocalDetectorServer
+from detector_service.model import count_parameters, load_weights
+from detector_service.train import evaluate
+from shared_schemas.config import EnvConfig
+from sim_server.env import ChaseEnv
+from trainer_client.metrics import box_iou
+from trainer_client.pid import PIDController
+
+FRESH_SEED = 90_210
+"""Never used by ``make detector`` (seed 0) or any other test."""
+FRESH_FRAMES = 400
+CARD_MARGIN = 0.08
+"""How far below the card's test-split figure fresh frames may fall (400 frames: the
+rate's standard error is about 2.5 points)."""
+DETECTION_RATE_FLOOR = 0.5
+"""Of the held-out frames (3-30 m, 2-3 px tall boxes): far below the issue's 99.5 %
+target, which these weights miss; the README says why."""
+CHASE_DETECTION_FLOOR = 0.75
+"""Of the frames of a real chase, where the intruder is closer (boxes ~5 px tall)."""
+
+
+@pytest.fixture(scope="module")
+def card() -> dict:
+    return json.loads(SHIPPED_CARD.read_text())
+
+
+@pytest.fixture(scope="module")
+def fresh_frames(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("fresh") / "data"
+    generate(DatasetConfig(out=out, seed=FRESH_SEED, train=0, val=0, test=FRESH_FRAMES))
+    return out
+
+
+def test_shipped_weights_are_small_and_match_their_card(card: dict) -> None:
+    assert SHIPPED_WEIGHTS.stat().st_size < 3 << 20
+    model = load_weights(SHIPPED_WEIGHTS)
+    assert count_parameters(model) == card["parameters"]
+    assert card["bytes"] == SHIPPED_WEIGHTS.stat().st_size
+    assert "chaser detector train" in card["command"]
+    assert card["test"]["visible_frames"] >= 1000
+
+
+def test_detection_rate_on_fresh_frames(fresh_frames: Path, card: dict) -> None:
+    report = evaluate(SHIPPED_WEIGHTS, fresh_frames, "test", threads=1)
+    assert report["visible_frames"] >= 0.8 * FRESH_FRAMES
+    assert report["detection_rate"] >= DETECTION_RATE_FLOOR, report
+    assert report["detection_rate"] >= card["test"]["detection_rate"] - CARD_MARGIN, report
+    assert report["negative_false_alarm_rate"] <= 0.1, report
+
+
+def test_measured_oracle_noise_is_the_cards(card: dict) -> None:
+    noise = detector_noise()
+    assert noise == oracle_noise(card["test"])
+    assert 0.0 < noise.edge_jitter < 0.5
+    assert len(noise.miss_rate) == 3
+    assert all(0.0 <= q < 1.0 - DETECTION_RATE_FLOOR for _, q in noise.miss_rate)
+
+
+@pytest.fixture(scope="module")
+def detector_url(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
+    log = tmp_path_factory.mktemp("det") / "det.log"
+    with LocalDetectorServer(SHIPPED_WEIGHTS, log_path=log) as url:
+        yield url
+
+
+def test_detector_mode_sees_the_intruder_the_pid_chases(detector_url: str) -> None:
+    """Render → HTTP → shipped weights → box, for a whole short chase."""
+    config = EnvConfig.model_validate(
+        {
+            "camera": {"width": 320, "height": 240},
+            "seed": 11,
+            "scenario": "straight",
+            "max_steps": 150,
+            "observation_mode": "detector",
+            "detector": {"url": detector_url},
+        }
+    )
+    env = ChaseEnv(config)
+    pid = PIDController()
+    state, info = env.reset()
+    pid.reset(0)
+    true_boxes, seen_boxes = [], []
+    for _ in range(config.max_steps):
+        state, _, terminated, truncated, info = env.step(pid.act(state[None])[0])
+        if info["true_box_px"] is not None:
+            true_boxes.append(info["true_box_px"])
+            seen = info["observed_box_px"]
+            seen_boxes.append(seen if seen is not None else (0.0, 0.0, 0.0, 0.0))
+        if terminated or truncated:
+            break
+    env.close()
+    assert len(true_boxes) >= 140  # the PID, steered by the detector, kept it in view
+    ious = box_iou(np.array(seen_boxes), np.array(true_boxes))
+    assert float(np.mean(ious >= 0.5)) >= CHASE_DETECTION_FLOOR
