@@ -23,6 +23,7 @@ from shared_schemas.detector import (
     DetectQuery,
     DetectResponse,
 )
+from shared_schemas.encoding import JSON, MSGPACK
 from shared_schemas.sim import (
     BatchStepRequest,
     BatchStepResponse,
@@ -66,6 +67,9 @@ class Route:
     """Media types of a binary request body (an image), for routes without a JSON ``request``."""
     public: bool = False
     """Open without the bearer token even when the service has one (``shared_schemas.auth``)."""
+    msgpack: bool = False
+    """Answers MessagePack when asked (``Accept``); every JSON request body may be
+    MessagePack instead (``shared_schemas.encoding``)."""
 
 
 ENV_ERRORS = (404, 422)
@@ -108,6 +112,7 @@ SIM_ROUTES: tuple[Route, ...] = (
         ResetResponse,
         request=ResetRequest,
         errors=(*ENV_ERRORS, *BODY_ERRORS),
+        msgpack=True,
     ),
     Route(
         "post",
@@ -116,6 +121,7 @@ SIM_ROUTES: tuple[Route, ...] = (
         StepResult,
         request=StepRequest,
         errors=(*ENV_ERRORS, *BODY_ERRORS, 409),
+        msgpack=True,
     ),
     Route(
         "post",
@@ -124,6 +130,7 @@ SIM_ROUTES: tuple[Route, ...] = (
         BatchStepResponse,
         request=BatchStepRequest,
         errors=(*ENV_ERRORS, *BODY_ERRORS, 409),
+        msgpack=True,
     ),
     Route(
         "get",
@@ -220,7 +227,7 @@ def build_openapi(title: str, version: str, routes: tuple[Route, ...]) -> dict[s
             op["requestBody"] = {
                 # An empty body reads as ``{}``: optional exactly when every field is.
                 "required": any(f.is_required() for f in r.request.model_fields.values()),
-                "content": {"application/json": {"schema": _ref(r.request)}},
+                "content": {t: {"schema": _ref(r.request)} for t in (JSON, MSGPACK)},
             }
         elif r.body_types:
             binary = {"type": "string", "format": "binary"}
@@ -232,9 +239,10 @@ def build_openapi(title: str, version: str, routes: tuple[Route, ...]) -> dict[s
         if r.status == 204:
             responses["204"] = {"description": "done"}
         elif r.response is not None:
+            answers = (r.content, MSGPACK) if r.msgpack else (r.content,)
             responses[str(r.status)] = {
                 "description": "ok",
-                "content": {r.content: {"schema": _ref(r.response)}},
+                "content": {t: {"schema": _ref(r.response)} for t in answers},
             }
         else:
             types = (r.content, *r.alternatives)

@@ -15,8 +15,10 @@ import orjson
 from flask import Flask, Response, current_app, g, request
 from pydantic import BaseModel
 
+from shared_schemas import encoding
 from shared_schemas.auth import HEALTH_PATH, install_bearer_auth
 from shared_schemas.config import DetectorLink, EnvConfig, ScenarioName
+from shared_schemas.encoding import MSGPACK, MSGPACK_TYPES
 from shared_schemas.openapi import SIM_ROUTES, build_openapi
 from shared_schemas.request_ids import install_request_ids
 from shared_schemas.responses import (
@@ -47,6 +49,7 @@ from sim_server.env import ChaseEnv
 from sim_server.errors import (
     DetectorUnavailable,
     EpisodeOver,
+    InvalidBody,
     InvalidConfig,
     SimError,
     UnsupportedMediaType,
@@ -70,12 +73,22 @@ def parse_body(model: type[M]) -> M:
     """The request body as ``model``; an empty body means ``{}`` (all defaults)."""
     data = read_body(current_app.config["MAX_CONTENT_LENGTH"])
     if not data.strip():
-        data = b"{}"
-    elif request.mimetype != JSON:
+        return model.model_validate_json(b"{}")
+    if request.mimetype != JSON and request.mimetype not in MSGPACK_TYPES:
         raise UnsupportedMediaType(
-            f"send the body as {JSON} (got {request.mimetype or 'no content type'!r})"
+            f"send the body as {JSON} or {MSGPACK} (got {request.mimetype or 'no content type'!r})"
         )
-    return model.model_validate_json(data)
+    try:
+        return encoding.validate(model, data, request.mimetype)
+    except encoding.UndecodableBody as exc:
+        raise InvalidBody(str(exc)) from exc
+
+
+def respond(model: BaseModel) -> Response:
+    """JSON, or MessagePack when the request's ``Accept`` asks for it (hot routes)."""
+    if encoding.wants_msgpack(request.headers.get("Accept")):
+        return Response(encoding.pack(model), mimetype=MSGPACK)
+    return json_response(model)
 
 
 def describe(env_id: str, env: ChaseEnv) -> EnvCreated:
@@ -225,7 +238,7 @@ def create_app(settings: SimServerSettings | None = None) -> Flask:
             result = env.reset_wire(body.seed, body.scenario, body.waypoints)
             view.record(env_id, env.config, result)
         metrics.episodes.inc()
-        return json_response(result)
+        return respond(result)
 
     @app.post("/v1/envs/<env_id>/step")
     def step_env(env_id: str) -> Response:
@@ -235,7 +248,7 @@ def create_app(settings: SimServerSettings | None = None) -> Flask:
             result = env.step_wire(body.action)
             view.record(env_id, env.config, result)
         metrics.steps.inc()
-        return json_response(result)
+        return respond(result)
 
     @app.post("/v1/step")
     def step_batch() -> Response:
@@ -272,7 +285,7 @@ def create_app(settings: SimServerSettings | None = None) -> Flask:
             for result, env in zip(results, envs, strict=True):
                 view.record(result.env_id, env.config, result)
         metrics.steps.inc(len(results))
-        return json_response(BatchStepResponse.model_construct(results=results))
+        return respond(BatchStepResponse.model_construct(results=results))
 
     @app.get("/v1/envs/<env_id>/render")
     def render_env(env_id: str) -> Response:

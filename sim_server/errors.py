@@ -35,6 +35,14 @@ class InvalidConfig(SimError):
     code = "invalid_config"
 
 
+class InvalidBody(SimError):
+    """A body that is not one value of its declared encoding (JSON's twin is pydantic's
+    ``json_invalid``, answered as ``invalid_json`` by the shared handlers)."""
+
+    status = 400
+    code = "invalid_body"
+
+
 class UnsupportedMediaType(SimError):
     status = 415
     code = "unsupported_media_type"

@@ -23,6 +23,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
+import msgpack
 import requests
 import schemathesis
 from hypothesis import HealthCheck, Phase, given, seed, settings
@@ -30,6 +31,7 @@ from hypothesis.errors import Unsatisfiable
 from schemathesis import Case, GenerationMode, Response
 from schemathesis.core.result import Err
 
+from shared_schemas.encoding import MSGPACK_TYPES
 from shared_schemas.sim import ErrorBody
 
 FUZZ_REQUESTS_ENV = "CHASER_FUZZ_REQUESTS"
@@ -43,6 +45,24 @@ MODES = (GenerationMode.POSITIVE, GenerationMode.NEGATIVE)
 FRONT_DOOR_STATUSES = (414, 431)
 """gunicorn's own answers to a request line or header over its limits (4094 / 8190 bytes),
 sent before the app runs, so in gunicorn's HTML rather than an ``ErrorBody``."""
+
+
+@schemathesis.serializer(*MSGPACK_TYPES)
+def _msgpack(context: Any, value: Any) -> bytes:
+    """The sim's MessagePack bodies, so the fuzzer sends those too (negative data
+    schemathesis generates is plain JSON-like values, which MessagePack can hold)."""
+    return bytes(msgpack.packb(_fit(value)))
+
+
+def _fit(value: Any) -> Any:
+    """Integers past MessagePack's 64 bits as floats (it has no bigger integer)."""
+    if isinstance(value, int) and not isinstance(value, bool):
+        return value if -(2**63) <= value < 2**64 else float(value)
+    if isinstance(value, list):
+        return [_fit(v) for v in value]
+    if isinstance(value, dict):
+        return {k: _fit(v) for k, v in value.items()}
+    return value
 
 
 def budget() -> int:

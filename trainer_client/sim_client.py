@@ -13,6 +13,10 @@ request has lost its envs anyway. Any other failure is not retried.
 When the retries run out the client raises ``SimUnavailable``, which the vector
 env turns into "move these envs to another server".
 
+``encoding="msgpack"`` sends MessagePack bodies and asks for MessagePack answers
+(reset, step, batch; ``shared_schemas.encoding``): about 40 % fewer bytes, for slow
+links; on loopback JSON is the faster (``bench/sim_throughput.py`` has both).
+
 Every request carries the shared bearer token when there is one: the ``token``
 argument, by default ``CHASER_TOKEN`` from the environment (``shared_schemas.auth``).
 ``https://`` URLs (a TLS reverse proxy in front of a server on another host) are
@@ -25,12 +29,13 @@ import http.client
 import socket
 import time
 import urllib.parse
-from typing import TypeVar
+from typing import Literal, TypeVar
 
 from pydantic import BaseModel, Field, ValidationError
 
 from shared_schemas.auth import auth_headers, resolve_token
 from shared_schemas.config import EnvConfig, ScenarioName, Waypoint
+from shared_schemas.encoding import JSON, MSGPACK, pack, validate
 from shared_schemas.sim import (
     BatchStepItem,
     BatchStepRequest,
@@ -95,6 +100,7 @@ class SimClient:
         timeout_s: float = 30.0,
         retry: RetryPolicy | None = None,
         token: str | None = None,
+        encoding: Literal["json", "msgpack"] = "json",
     ) -> None:
         url = urllib.parse.urlsplit(base_url)
         if url.scheme not in ("http", "https") or not url.hostname:
@@ -108,6 +114,11 @@ class SimClient:
         self.timeout_s = timeout_s
         self.retry = retry or RetryPolicy()
         self._auth = auth_headers(resolve_token(token))
+        self.encoding = encoding
+        """Bodies of every request, and answers of reset and step: ``shared_schemas.encoding``."""
+        self._media = MSGPACK if encoding == "msgpack" else JSON
+        if encoding == "msgpack":
+            self._auth = {**self._auth, "Accept": MSGPACK}
         self._conn: http.client.HTTPConnection | None = None
 
     def _connection(self) -> http.client.HTTPConnection:
@@ -156,17 +167,22 @@ class SimClient:
     def _call(
         self, method: str, path: str, model: type[M] | None, body: BaseModel | None = None
     ) -> M | None:
-        payload = body.model_dump_json(exclude_none=True).encode() if body is not None else None
-        status, _, data = self.request(
-            method, path, payload, "application/json" if payload else None
-        )
+        payload = None
+        if body is not None:
+            if self._media == MSGPACK:
+                payload = pack(body, exclude_none=True)
+            else:
+                payload = body.model_dump_json(exclude_none=True).encode()
+        status, media, data = self.request(method, path, payload, self._media if payload else None)
         if status >= 400:
             try:
                 error = ErrorBody.model_validate_json(data)
             except ValidationError:
                 error = None
             raise SimClientError(status, error, data)
-        return model.model_validate_json(data) if model is not None else None
+        if model is None:
+            return None
+        return validate(model, data, media.split(";", 1)[0].strip())
 
     def _get(self, method: str, path: str, model: type[M], body: BaseModel | None = None) -> M:
         result = self._call(method, path, model, body)
