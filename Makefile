@@ -48,6 +48,8 @@ bench: venv
 	$(BIN)/python bench/trainer_throughput.py
 	$(BIN)/python bench/detector.py
 	$(BIN)/python bench/load.py
+	$(BIN)/python bench/hot_path.py
+	$(BIN)/python bench/peers.py
 
 # Aggregate env steps/s with 1, 2 and 4 sim servers, oracle and vision (about 3 min).
 bench-scaling: venv

@@ -1,7 +1,8 @@
 """Sim throughput, side by side in one run: in-process vs HTTP (single, batched).
 
-Prints one JSON object. The env is the default (oracle observations, 640x480
-camera intrinsics, dt 0.1 s, physics 240 Hz); actions are seeded random.
+Prints one JSON object (each HTTP figure in JSON and in MessagePack bodies). The env
+is the default (oracle observations, 640x480 camera intrinsics, dt 0.1 s, physics
+240 Hz); actions are seeded random.
 Ratios are the figures to compare across machines: this machine is noisy.
 
     python bench/sim_throughput.py [--steps N] [--batch 16]
@@ -14,6 +15,7 @@ import json
 import os
 import platform
 import time
+from typing import Literal
 
 import numpy as np
 import requests
@@ -23,6 +25,8 @@ from shared_schemas.sim import StepRequest, StepResult
 from sim_server.env import ChaseEnv
 from trainer_client.local_server import LocalSimServer
 from trainer_client.sim_client import SimClient
+
+Encoding = Literal["json", "msgpack"]
 
 CONFIG = EnvConfig(seed=0, lost_limit=100_000)  # episodes run to the step limit
 
@@ -49,8 +53,8 @@ def in_process(steps: int, n_envs: int = 1) -> float:
     return steps / elapsed
 
 
-def http_single(url: str, steps: int) -> float:
-    with SimClient(url) as client:
+def http_single(url: str, steps: int, encoding: Encoding = "json") -> float:
+    with SimClient(url, encoding=encoding) as client:
         env_id = client.create_env(CONFIG).env_id
         client.reset(env_id)
         todo = actions(steps)
@@ -90,8 +94,8 @@ def http_single_requests(url: str, steps: int) -> float:
     return steps / elapsed
 
 
-def http_batched(url: str, batches: int, batch: int) -> float:
-    with SimClient(url) as client:
+def http_batched(url: str, batches: int, batch: int, encoding: Encoding = "json") -> float:
+    with SimClient(url, encoding=encoding) as client:
         ids = [
             client.create_env(CONFIG.model_copy(update={"seed": i})).env_id for i in range(batch)
         ]
@@ -123,6 +127,8 @@ def main() -> None:
         single = http_single(url, args.steps)
         plain = http_single_requests(url, args.steps // 2)
         batched = http_batched(url, max(1, args.steps // args.batch), args.batch)
+        single_mp = http_single(url, args.steps, "msgpack")
+        batched_mp = http_batched(url, max(1, args.steps // args.batch), args.batch, "msgpack")
     overhead_ms = (1.0 / single - 1.0 / inproc) * 1e3
     print(
         json.dumps(
@@ -144,6 +150,12 @@ def main() -> None:
                 "ratio_single_to_in_process": round(single / inproc, 3),
                 "single_step_http_overhead_ms": round(overhead_ms, 3),
                 "requests_client_extra_ms": round((1.0 / plain - 1.0 / single) * 1e3, 3),
+                "msgpack_http_single_steps_per_s": round(single_mp, 1),
+                "msgpack_http_batched_steps_per_s": round(batched_mp, 1),
+                "msgpack_ratio_batched_to_in_process": round(batched_mp / inproc, 3),
+                "msgpack_single_step_http_overhead_ms": round(
+                    (1.0 / single_mp - 1.0 / inproc) * 1e3, 3
+                ),
             },
             indent=2,
         )
