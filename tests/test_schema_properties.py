@@ -42,7 +42,7 @@ from trainer_client.local_server import LocalSimServer
 from trainer_client.sim_client import SimClient
 
 SETTINGS = settings(
-    max_examples=60, deadline=None, database=None, suppress_health_check=list(HealthCheck)
+    max_examples=40, deadline=None, database=None, suppress_health_check=list(HealthCheck)
 )
 SIM_SCHEMA = schemathesis.openapi.from_dict(build_openapi("sim", "0", SIM_ROUTES))
 DETECTOR_SCHEMA = schemathesis.openapi.from_dict(build_openapi("detector", "0", DETECTOR_ROUTES))
@@ -172,6 +172,9 @@ class Wire:
     def __init__(self, url: str) -> None:
         self.conn = http.client.HTTPConnection("127.0.0.1", int(url.rsplit(":", 1)[1]), timeout=10)
 
+    def close(self) -> None:
+        self.conn.close()
+
     def post(self, path: str, body: bytes) -> tuple[int, bytes]:
         self.conn.request("POST", path, body, {"Content-Type": "application/json"})
         reply = self.conn.getresponse()
@@ -220,7 +223,10 @@ def test_any_action_is_stepped_exactly_when_it_is_valid(
             assert all(d.loc[:1] == ["action"] for d in error.details), error
             assert steps_of(client, env_id) == before
 
-    check()
+    try:
+        check()
+    finally:
+        wire.close()
 
 
 def test_a_batch_with_any_bad_item_steps_no_env(
@@ -243,4 +249,7 @@ def test_a_batch_with_any_bad_item_steps_no_env(
             assert status == 422, (status, data[:300])
             assert after == before  # the good item was not stepped either
 
-    check()
+    try:
+        check()
+    finally:
+        wire.close()

@@ -150,7 +150,9 @@ def run_load(config: LoadConfig) -> LoadResult:
     All clients start together, once every one has its connection and env (a barrier),
     so the window is the same for all of them.
     """
-    context = multiprocessing.get_context("spawn")  # clean processes: no inherited threads
+    # Forked: a client needs nothing the parent holds but its arguments, and starting
+    # 8 interpreters from scratch would take longer than a short run itself.
+    context = multiprocessing.get_context("fork")
     start = context.Barrier(config.clients)
     queue: Queue = context.Queue()
     procs = [
