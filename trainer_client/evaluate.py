@@ -53,9 +53,9 @@ FRAME_SCENARIO = ScenarioName.ZIGZAG.value  # paper Fig. 6 shows a zig-zag episo
 
 
 DETECTOR_CAMERA = {"width": 320, "height": 240}
-"""The camera of detector-mode evaluation unless the env config sets one: the paper's
-640x480 costs 4x the rendering and detection, and at 320x240 a drone 10 m off still
-spans about 10 px (at 160x120 about 5 x 1 px, too few for an IoU >= 0.5 box)."""
+"""The frame size of detector-mode evaluation (field of view and tilt stay the env's):
+the shipped detector's training scale; the paper's 640x480 costs 4x the rendering and
+detection, and at 160x120 a drone 10 m off is about 5 x 1 px."""
 
 
 class EvalError(Exception):
@@ -93,8 +93,9 @@ def resolve_scenarios(config: EvalConfig) -> list[EvalScenario]:
         if config.detector is None:
             raise EvalError("observation mode 'detector' needs a detector service URL")
         base["detector"] = {**base["detector"], "url": config.detector}
-        if "camera" not in config.env.model_fields_set:
-            base["camera"] = {**base["camera"], **DETECTOR_CAMERA}
+        # The policy's own env config carries its training camera (640x480); its
+        # observations are normalised boxes, so only the detector cares about pixels.
+        base["camera"] = {**base["camera"], **DETECTOR_CAMERA}
 
     def env(**fields: Any) -> EnvConfig:
         try:
