@@ -1,10 +1,10 @@
-"""The load bench's short variant: 8 sim clients, then 4 detector clients, 0 errors.
+"""The load bench's 10-second variant: 8 sim clients, then 4 detector clients, 0 errors.
 
 The same pool as ``bench/load.py`` (``trainer_client.loadgen``: one process per client,
 its own env and connection, a common start and deadline) against real loopback
-servers, for 4 s and 2 s. What is asserted is correctness under concurrency: no
-client saw an error, every client was served, and the servers still answer; the
-latencies and throughput are the bench's to report, not the test's to judge.
+servers, for 6 s and 4 s (10 s of load in all). What is asserted is correctness under
+concurrency: no client saw an error, every client was served, and the servers still
+answer; the latencies and throughput are the bench's to report, not the test's to judge.
 """
 
 from __future__ import annotations
@@ -18,9 +18,9 @@ from trainer_client.local_server import LocalSimServer
 from trainer_client.sim_client import SimClient
 
 
-def test_eight_sim_clients_for_four_seconds_see_no_error(tmp_path: Path) -> None:
+def test_eight_sim_clients_for_six_seconds_see_no_error(tmp_path: Path) -> None:
     with LocalSimServer(log_path=tmp_path / "sim.log") as url:
-        result = run_load(LoadConfig(target="sim", url=url, clients=8, seconds=4.0))
+        result = run_load(LoadConfig(target="sim", url=url, clients=8, seconds=6.0))
         assert result.errors == 0, result.error_samples
         assert len(result.requests_per_client) == 8
         assert min(result.requests_per_client) > 0, result.requests_per_client
@@ -29,11 +29,11 @@ def test_eight_sim_clients_for_four_seconds_see_no_error(tmp_path: Path) -> None
             assert client.health().status == "ok"
 
 
-def test_four_detector_clients_for_two_seconds_see_no_error(
+def test_four_detector_clients_for_four_seconds_see_no_error(
     fresh_weights: Path, tmp_path: Path
 ) -> None:
     with LocalDetectorServer(fresh_weights, log_path=tmp_path / "detector.log") as url:
-        result = run_load(LoadConfig(target="detector", url=url, clients=4, seconds=2.0))
+        result = run_load(LoadConfig(target="detector", url=url, clients=4, seconds=4.0))
         assert result.errors == 0, result.error_samples
         assert min(result.requests_per_client) > 0, result.requests_per_client
         with DetectorClient(url) as client:
