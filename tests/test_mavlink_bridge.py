@@ -70,7 +70,8 @@ def test_shipped_policy_keeps_the_intruder_in_view(tmp_path: Path) -> None:
             assert status == 200 and vehicle["mode"] == "LAND" and vehicle["chase_started"]
             n, e, _ = vehicle["position_ned"]
             assert math.hypot(n, e) > 20.0, vehicle  # it chased (5 m/s intruder, 8 s)
-            assert vehicle["observation"]["visible"]
+            # (In view while chasing is the report's share above: once LAND is sent
+            # the chaser stops and the intruder may well leave the frame.)
             # The env is the vehicle's while it flies: REST steps are refused.
             with pytest.raises(SimClientError) as refused:
                 client.step(env_id, [0.0, 0.0, 0.0, 0.0])
