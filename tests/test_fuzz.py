@@ -79,9 +79,11 @@ def sim_target(url: str, env_id: str, vehicle_env_id: str) -> Target:
 
 
 def assert_clean(record: Record, wanted: int) -> None:
-    print(f"\n{record.requests} requests in {record.seconds:.1f} s\n{record.table()}")
+    seed = fuzz_seed()
+    print(f"\n{record.requests} requests in {record.seconds:.1f} s (seed {seed})\n{record.table()}")
     assert record.requests >= wanted, record.table()
-    assert not record.server_errors, "\n".join(str(s) for s in record.server_errors[:20])
+    replay = f"replay: make fuzz FUZZ_SEED={seed}\n"
+    assert not record.server_errors, replay + "\n".join(str(s) for s in record.server_errors[:20])
     assert not record.bad_error_bodies, "\n".join(str(s) for s in record.bad_error_bodies[:20])
 
 
