@@ -525,7 +525,7 @@ class ChaseEnv(gym.Env[np.ndarray, np.ndarray]):
         assert self._outcome is not None
         o = self._outcome
         return ResetResponse.model_construct(
-            observation=self._wire_observation(o),
+            observation=wire_observation(o),
             state=self._history.tolist(),
             info=self._wire_info(o),
         )
@@ -533,27 +533,13 @@ class ChaseEnv(gym.Env[np.ndarray, np.ndarray]):
     def step_wire(self, action: list[float]) -> StepResult:
         o = self.advance(action)
         return StepResult.model_construct(
-            observation=self._wire_observation(o),
+            observation=wire_observation(o),
             state=self._history.tolist(),
             reward=o.terms.total,
             reward_terms=o.terms,
             terminated=o.terminated,
             truncated=o.truncated,
             info=self._wire_info(o),
-        )
-
-    def _wire_observation(self, o: StepOutcome) -> Observation:
-        v = o.observation
-        return Observation.model_construct(
-            x_low=v[0],
-            y_low=v[1],
-            x_high=v[2],
-            y_high=v[3],
-            v_x=v[4],
-            v_y=v[5],
-            v_z=v[6],
-            yaw=v[7],
-            visible=o.observed.box_px is not None,
         )
 
     def _normalised(self, box: PixelBox | None) -> Box | None:
@@ -590,6 +576,22 @@ class ChaseEnv(gym.Env[np.ndarray, np.ndarray]):
             chaser=_pose(o.chaser),
             intruder=_pose(o.intruder),
         )
+
+
+def wire_observation(o: StepOutcome) -> Observation:
+    """The observation of a step outcome as it travels (``visible``: a box was observed)."""
+    v = o.observation
+    return Observation.model_construct(
+        x_low=v[0],
+        y_low=v[1],
+        x_high=v[2],
+        y_high=v[3],
+        v_x=v[4],
+        v_y=v[5],
+        v_z=v[6],
+        yaw=v[7],
+        visible=o.observed.box_px is not None,
+    )
 
 
 def _pose(state: RigidState) -> Pose:

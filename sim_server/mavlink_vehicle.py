@@ -38,9 +38,9 @@ from pydantic import BaseModel, ConfigDict, Field
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from shared_schemas.config import EnvConfig, ScenarioName, SpawnConfig
-from shared_schemas.sim import Observation, VehicleStatus
+from shared_schemas.sim import VehicleStatus
 from sim_server.copter import Copter, FlightTarget, Phase, wrap_pi
-from sim_server.env import ChaseEnv, StepOutcome
+from sim_server.env import ChaseEnv, StepOutcome, wire_observation
 from sim_server.errors import EnvNotFound, SimError
 from sim_server.mavlink_link import VehicleLink
 from sim_server.mavlink_telemetry import Home, Kinematics, message
@@ -299,20 +299,7 @@ class MavlinkVehicle:
     def status(self) -> VehicleStatus:
         """A snapshot for the REST API (read from another thread: values, not locks)."""
         k, outcome, copter = self._kin, self._outcome, self.copter
-        observation = None
-        if outcome is not None:
-            v = outcome.observation
-            observation = Observation(
-                x_low=v[0],
-                y_low=v[1],
-                x_high=v[2],
-                y_high=v[3],
-                v_x=v[4],
-                v_y=v[5],
-                v_z=v[6],
-                yaw=v[7],
-                visible=outcome.visible,
-            )
+        observation = None if outcome is None else wire_observation(outcome)
         return VehicleStatus(
             env_id=self.env_id,
             url=self.link.bound_url,
