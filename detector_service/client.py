@@ -1,12 +1,14 @@
 """A lean HTTP client of the detector service, for the sim's ``detector`` mode and benches.
 
 Like ``trainer_client.sim_client``: ``http.client`` over one kept-alive connection
-(``requests`` would add about a millisecond a call, half the detector's budget),
+(``shared_schemas.transport``; ``requests`` would add about a millisecond a call,
+half the detector's budget),
 bodies parsed by the ``shared_schemas`` models. Frames go as raw RGB straight from
 the numpy buffer (no PNG encoding, no copy).
 
 Retries differ from the sim client's on purpose: a detection changes nothing on
-the server, so a request whose connection broke can always be sent again. A refused
+the server, so a request whose connection broke can always be sent again (the
+transport's ``idempotent``). A refused
 connection is retried with the ``RetryPolicy``'s backoff, a kept-alive socket the
 server closed is reopened at once; a timeout is not retried (a slow server would
 only be slower). Then the client raises ``DetectorUnavailable``, as it does for
@@ -25,12 +27,6 @@ client for concurrent frames. After a fork the child opens its own connection.
 
 from __future__ import annotations
 
-import http.client
-import os
-import socket
-import threading
-import time
-import urllib.parse
 from collections.abc import Sequence
 from typing import TypeVar
 
@@ -46,15 +42,11 @@ from shared_schemas.detector import (
 )
 from shared_schemas.request_ids import request_id_header
 from shared_schemas.sim import ErrorBody, Health
-from trainer_client.sim_client import RetryPolicy
+from shared_schemas.transport import KeepAliveTransport, RetryPolicy, TransportError
 
 M = TypeVar("M", bound=BaseModel)
 
 RAW_RGB = "image/x-raw-rgb"
-RECONNECT_ERRORS = (http.client.RemoteDisconnected, ConnectionResetError, BrokenPipeError)
-"""The connection broke before an answer: the request is resent (it is idempotent)."""
-NOT_SENT_ERRORS = (ConnectionRefusedError, socket.gaierror)
-"""Nothing reached a server: retried after the policy's pause."""
 
 
 class DetectorClientError(Exception):
@@ -103,35 +95,11 @@ class DetectorClient:
         retry: RetryPolicy | None = None,
         token: str | None = None,
     ) -> None:
-        parts = urllib.parse.urlsplit(url)
-        if parts.scheme not in ("http", "https") or not parts.hostname:
-            raise ValueError(f"expected http(s)://host:port, got {url!r}")
-        self.url = url.rstrip("/")
-        self._prefix = parts.path.rstrip("/")
-        self._https = parts.scheme == "https"
-        self._host = parts.hostname
-        self._port = parts.port or (443 if self._https else 80)
+        # A detection changes nothing on the server: any broken request may be resent.
+        self.transport = KeepAliveTransport(url, timeout_s, retry, idempotent=True)
+        self.url = self.transport.url
         self.timeout_s = timeout_s
-        self.retry = retry or RetryPolicy()
         self._auth = auth_headers(resolve_token(token))
-        self._conn: http.client.HTTPConnection | None = None
-        self._pid = os.getpid()
-        self._lock = threading.Lock()
-
-    # ---- transport ------------------------------------------------------------------
-
-    def _connection(self) -> http.client.HTTPConnection:
-        if self._pid != os.getpid():  # forked: the parent's socket is not ours to use
-            self._conn, self._pid = None, os.getpid()
-        if self._conn is None:
-            kind = http.client.HTTPSConnection if self._https else http.client.HTTPConnection
-            self._conn = kind(self._host, self._port, timeout=self.timeout_s)
-        return self._conn
-
-    def _drop(self) -> None:
-        if self._conn is not None:
-            self._conn.close()
-            self._conn = None
 
     def request(
         self,
@@ -140,50 +108,24 @@ class DetectorClient:
         body: bytes | memoryview | None = None,
         content_type: str | None = None,
     ) -> tuple[int, bytes]:
-        """``(status, body)`` of one request, retried as the module docstring says.
+        """``(status, body)`` of one request, retried as ``shared_schemas.transport`` says.
 
         Raises ``DetectorUnavailable`` when no answer came, or the answer was a 5xx.
         """
         headers = {"Content-Type": content_type} if content_type else {}
         headers.update(self._auth)
         headers.update(request_id_header())
-        pauses = self.retry.pauses()
-        reopened = False
-        with self._lock:
-            while True:
-                conn = self._connection()
-                try:
-                    conn.request(method, self._prefix + path, body=body, headers=headers)
-                    response = conn.getresponse()
-                    data = response.read()
-                except RECONNECT_ERRORS as exc:
-                    self._drop()
-                    if not reopened:  # a kept-alive socket the server closed while idle
-                        reopened = True
-                        continue
-                    if not pauses:
-                        raise DetectorUnavailable(self.url, f"{type(exc).__name__}: {exc}") from exc
-                    time.sleep(pauses.pop(0))
-                    continue
-                except NOT_SENT_ERRORS as exc:
-                    self._drop()
-                    if not pauses:
-                        raise DetectorUnavailable(self.url, f"{type(exc).__name__}: {exc}") from exc
-                    time.sleep(pauses.pop(0))
-                    continue
-                except (OSError, http.client.HTTPException) as exc:  # timeouts included
-                    self._drop()
-                    raise DetectorUnavailable(self.url, f"{type(exc).__name__}: {exc}") from exc
-                if response.will_close:
-                    self._drop()
-                break
-        if response.status >= 500:
+        try:
+            status, _, data = self.transport.send(method, path, body, headers)
+        except TransportError as exc:
+            raise DetectorUnavailable(self.url, exc.reason) from exc
+        if status >= 500:
             error = self._error_body(data)
             detail = error.message if error else data[:200].decode(errors="replace")
-            raise DetectorUnavailable(self.url, f"HTTP {response.status}: {detail}")
-        if response.status >= 400:
-            raise DetectorRequestError(self.url, response.status, self._error_body(data), data)
-        return response.status, data
+            raise DetectorUnavailable(self.url, f"HTTP {status}: {detail}")
+        if status >= 400:
+            raise DetectorRequestError(self.url, status, self._error_body(data), data)
+        return status, data
 
     @staticmethod
     def _error_body(data: bytes) -> ErrorBody | None:
@@ -260,8 +202,7 @@ class DetectorClient:
         return self._call("POST", path, BatchDetectResponse, frames.data.cast("B"), RAW_RGB)
 
     def close(self) -> None:
-        with self._lock:
-            self._drop()
+        self.transport.close()
 
     def __enter__(self) -> DetectorClient:
         return self

@@ -788,8 +788,9 @@ def test_client_reconnects_after_the_server_closes_an_idle_connection(
 ) -> None:
     with DetectorClient(server.url, timeout_s=TIMEOUT_S) as c:
         c.health()
-        assert c._conn is not None and c._conn.sock is not None
-        c._conn.sock.shutdown(2)  # as the server's keep-alive timeout would
+        conn = c.transport.connection()
+        assert conn.sock is not None
+        conn.sock.shutdown(2)  # as the server's keep-alive timeout would
         assert c.health().status == "ok"
 
 

@@ -1,6 +1,7 @@
 """A lean HTTP client of the sim server, built on the shared wire models.
 
-``http.client`` over one keep-alive connection: the ``requests`` stack costs
+``http.client`` over one keep-alive connection (``shared_schemas.transport``, with
+``RetryPolicy``, shared with the detector's client): the ``requests`` stack costs
 about 1.2 ms a call on these machines, which would dominate a 0.3 ms env step.
 Bodies are built and parsed by the ``shared_schemas`` models (pydantic's Rust
 JSON), so the client and the server cannot disagree about the format.
@@ -26,12 +27,10 @@ verified against the system's CAs, or ``SSL_CERT_FILE`` for a private CA.
 from __future__ import annotations
 
 import http.client
-import socket
-import time
 import urllib.parse
 from typing import Literal, TypeVar
 
-from pydantic import BaseModel, Field, ValidationError
+from pydantic import BaseModel, ValidationError
 
 from shared_schemas.auth import auth_headers, resolve_token
 from shared_schemas.config import EnvConfig, ScenarioName, Waypoint
@@ -50,25 +49,9 @@ from shared_schemas.sim import (
     StepRequest,
     StepResult,
 )
+from shared_schemas.transport import KeepAliveTransport, RetryPolicy, TransportError
 
 M = TypeVar("M", bound=BaseModel)
-
-# The kept-alive socket was closed by the server while idle: reopen and send again.
-RECONNECT_ERRORS = (http.client.RemoteDisconnected, ConnectionResetError, BrokenPipeError)
-# Nothing was sent: safe to retry any request after a pause.
-NOT_SENT_ERRORS = (ConnectionRefusedError, socket.gaierror)
-
-
-class RetryPolicy(BaseModel):
-    """How long a client keeps trying a server that does not answer."""
-
-    attempts: int = Field(4, ge=1, le=100, description="tries per request")
-    backoff_s: float = Field(0.1, gt=0, le=60, description="first pause; doubles each try")
-    max_backoff_s: float = Field(2.0, gt=0, le=600)
-
-    def pauses(self) -> list[float]:
-        """The pauses between tries, in order."""
-        return [min(self.max_backoff_s, self.backoff_s * 2**i) for i in range(self.attempts - 1)]
 
 
 class SimUnavailable(Exception):
@@ -102,30 +85,19 @@ class SimClient:
         token: str | None = None,
         encoding: Literal["json", "msgpack"] = "json",
     ) -> None:
-        url = urllib.parse.urlsplit(base_url)
-        if url.scheme not in ("http", "https") or not url.hostname:
-            raise ValueError(f"expected http(s)://host:port, got {base_url!r}")
-        self.base_url = base_url.rstrip("/")
-        self.host = url.hostname
-        self.https = url.scheme == "https"
-        self.port = url.port or (443 if self.https else 80)
-        self.prefix = url.path.rstrip("/")
-        """A path before every route: a server behind a proxy at https://host/sim1/."""
+        # A step broken mid-way may have been applied: it is not sent again.
+        self.transport = KeepAliveTransport(base_url, timeout_s, retry, idempotent=False)
+        self.base_url = self.transport.url
         self.timeout_s = timeout_s
-        self.retry = retry or RetryPolicy()
         self._auth = auth_headers(resolve_token(token))
         self.encoding = encoding
         """Bodies of every request, and answers of reset and step: ``shared_schemas.encoding``."""
         self._media = MSGPACK if encoding == "msgpack" else JSON
         if encoding == "msgpack":
             self._auth = {**self._auth, "Accept": MSGPACK}
-        self._conn: http.client.HTTPConnection | None = None
 
     def _connection(self) -> http.client.HTTPConnection:
-        if self._conn is None:
-            kind = http.client.HTTPSConnection if self.https else http.client.HTTPConnection
-            self._conn = kind(self.host, self.port, timeout=self.timeout_s)
-        return self._conn
+        return self.transport.connection()
 
     def request(
         self, method: str, path: str, body: bytes | None = None, content_type: str | None = None
@@ -137,32 +109,10 @@ class SimClient:
         """
         headers = {"Content-Type": content_type} if content_type else {}
         headers.update(self._auth)
-        pauses = self.retry.pauses()
-        reopened = False
-        while True:
-            conn = self._connection()
-            try:
-                conn.request(method, self.prefix + path, body=body, headers=headers)
-                response = conn.getresponse()
-                data = response.read()
-            except RECONNECT_ERRORS as exc:
-                self.close()
-                if not reopened:  # a kept-alive socket the server closed while idle
-                    reopened = True
-                    continue
-                raise SimUnavailable(self.base_url, f"{type(exc).__name__}: {exc}") from exc
-            except NOT_SENT_ERRORS as exc:
-                self.close()
-                if not pauses:
-                    raise SimUnavailable(self.base_url, f"{type(exc).__name__}: {exc}") from exc
-                time.sleep(pauses.pop(0))
-                continue
-            except (OSError, http.client.HTTPException) as exc:
-                self.close()
-                raise SimUnavailable(self.base_url, f"{type(exc).__name__}: {exc}") from exc
-            if response.will_close:
-                self.close()
-            return response.status, response.getheader("Content-Type", ""), data
+        try:
+            return self.transport.send(method, path, body, headers)
+        except TransportError as exc:
+            raise SimUnavailable(self.base_url, exc.reason) from exc
 
     def _call(
         self, method: str, path: str, model: type[M] | None, body: BaseModel | None = None
@@ -229,9 +179,7 @@ class SimClient:
         return data
 
     def close(self) -> None:
-        if self._conn is not None:
-            self._conn.close()
-            self._conn = None
+        self.transport.close()
 
     def __enter__(self) -> SimClient:
         return self
