@@ -60,7 +60,7 @@ class VehicleConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     url: str = Field(description="udpout:HOST:PORT, udpin:HOST:PORT or tcpin:HOST:PORT")
-    speedup: float = Field(1.0, gt=0.0, le=20.0, description="sim seconds per wall second")
+    speedup: float = Field(1.0, ge=0.01, le=20.0, description="sim seconds per wall second")
     system_id: int = Field(1, ge=1, le=255)
     component_id: int = Field(mavlink.MAV_COMP_ID_AUTOPILOT1, ge=1, le=255)
     home: Home = Home()

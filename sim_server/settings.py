@@ -46,7 +46,7 @@ class SimServerSettings(BaseModel):
     mavlink_env: EnvConfig | None = Field(
         None, description="config of those envs; default: sim_server.mavlink_vehicle's"
     )
-    mavlink_speedup: float = Field(1.0, gt=0.0, le=20.0, description="sim s per wall s")
+    mavlink_speedup: float = Field(1.0, ge=0.01, le=20.0, description="sim s per wall s")
     mavlink_seed: int | None = Field(None, ge=0, description="seed of their first episode")
     mavlink_hosts: list[str] = Field(
         default_factory=lambda: list(LOOPBACK_HOSTS),
