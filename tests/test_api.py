@@ -12,21 +12,19 @@ The last test checks the normal server survived everything before it, so keep it
 from __future__ import annotations
 
 import contextlib
-import http.client
 import json
 import math
 import re
 import threading
 import time
-import urllib.parse
-from collections.abc import Callable, Iterable, Iterator
-from dataclasses import dataclass
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
 import pytest
+from http_helpers import Reply, metric, metrics_text, raw
 
 from shared_schemas.config import EnvConfig, ScenarioName
 from shared_schemas.openapi import SIM_ROUTES, flask_rule
@@ -56,38 +54,6 @@ EXPECTED_500S: list[str] = []
 # ---- plumbing -----------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
-class Reply:
-    status: int
-    headers: dict[str, str]
-    body: bytes
-
-    def json(self) -> Any:
-        return json.loads(self.body)
-
-
-def raw(
-    url: str,
-    method: str,
-    path: str,
-    body: bytes | Iterable[bytes] | None = None,
-    content_type: str | None = None,
-) -> Reply:
-    """One request on its own connection: exactly these bytes, this content type.
-
-    An iterable body goes out with ``Transfer-Encoding: chunked`` (no Content-Length).
-    """
-    parts = urllib.parse.urlsplit(url)
-    conn = http.client.HTTPConnection(parts.hostname or "127.0.0.1", parts.port, timeout=TIMEOUT_S)
-    try:
-        headers = {"Content-Type": content_type} if content_type else {}
-        conn.request(method, path, body=body, headers=headers)
-        resp = conn.getresponse()
-        return Reply(resp.status, {k.lower(): v for k, v in resp.getheaders()}, resp.read())
-    finally:
-        conn.close()
-
-
 def names_field(body: ErrorBody, field: str) -> bool:
     """A detail whose loc names ``field``.
 
@@ -114,19 +80,6 @@ def assert_error(
         assert status == 422
         assert names_field(body, field), data
     return body
-
-
-def metric(text: str, name: str) -> float:
-    match = re.search(rf"^{re.escape(name)} (\S+)$", text, re.MULTILINE)
-    assert match, f"{name} not in /metrics"
-    return float(match.group(1))
-
-
-def metrics_text(url: str) -> str:
-    reply = raw(url, "GET", "/metrics")
-    assert reply.status == 200
-    assert reply.headers["content-type"].startswith("text/plain")
-    return reply.body.decode()
 
 
 def decode(image: bytes) -> np.ndarray:

@@ -21,14 +21,14 @@ import json
 import struct
 import threading
 import zlib
-from collections.abc import Iterable, Iterator
-from dataclasses import dataclass
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
 import pytest
+from http_helpers import Reply, metric, metrics_text, raw
 
 from chaser.cli import main as chaser_main
 from detector_service.client import (
@@ -68,38 +68,6 @@ SERVER_ARGS = [
 
 
 # ---- plumbing ---------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class Reply:
-    status: int
-    headers: dict[str, str]
-    body: bytes
-
-    def json(self) -> Any:
-        return json.loads(self.body)
-
-
-def raw(
-    url: str,
-    method: str,
-    path: str,
-    body: bytes | Iterable[bytes] | None = None,
-    content_type: str | None = None,
-    headers: dict[str, str] | None = None,
-) -> Reply:
-    """One request on its own connection; an iterable body goes out chunked."""
-    port = int(url.rsplit(":", 1)[1])
-    conn = http.client.HTTPConnection("127.0.0.1", port, timeout=TIMEOUT_S)
-    try:
-        sent = dict(headers or {})
-        if content_type:
-            sent["Content-Type"] = content_type
-        conn.request(method, path, body=body, headers=sent)
-        resp = conn.getresponse()
-        return Reply(resp.status, {k.lower(): v for k, v in resp.getheaders()}, resp.read())
-    finally:
-        conn.close()
 
 
 def assert_error(
@@ -165,19 +133,6 @@ def lying_jpeg(width: int, height: int) -> bytes:
     i = data.index(b"\xff\xc0")
     data[i + 5 : i + 9] = struct.pack(">HH", height, width)
     return bytes(data)
-
-
-def metrics_text(url: str) -> str:
-    reply = raw(url, "GET", "/metrics")
-    assert reply.status == 200
-    return reply.body.decode()
-
-
-def metric(text: str, name: str) -> float:
-    for line in text.splitlines():
-        if line.startswith(name + " "):
-            return float(line.split()[1])
-    raise AssertionError(f"{name} not in /metrics")
 
 
 def expected_boxes(

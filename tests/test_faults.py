@@ -32,37 +32,18 @@ from typing import Any
 import numpy as np
 import pytest
 import torch
+from training_helpers import tiny_train_config
 
 from trainer_client import checkpoint
 from trainer_client.checkpoint import CheckpointError, save_atomic
-from trainer_client.ddpg import DDPGConfig
 from trainer_client.local_server import LocalSimServer
-from trainer_client.training import CHECKPOINT_NAME, TrainConfig, Trainer, run
-
-
-def tiny_config(out: Path, sims: list[str], steps: int) -> TrainConfig:
-    ddpg = DDPGConfig(
-        hidden=[32, 32], batch_size=16, warmup_steps=32, buffer_size=5000, critic_warmup_updates=10
-    )
-    return TrainConfig(
-        sims=sims,
-        envs=2,
-        steps=steps,
-        out=out,
-        seed=5,
-        threads=1,
-        checkpoint_every=100,
-        log_every=50,
-        tensorboard=False,
-        progress=False,
-        ddpg=ddpg,
-    )
+from trainer_client.training import CHECKPOINT_NAME, Trainer, run
 
 
 def test_training_waits_for_its_only_sim_to_restart_and_loses_nothing(tmp_path: Path) -> None:
     sim = LocalSimServer(log_path=tmp_path / "first.log")
     url = sim.start()
-    trainer = Trainer(tiny_config(tmp_path / "run", [url], steps=300))
+    trainer = Trainer(tiny_train_config(tmp_path / "run", [url], steps=300, seed=5))
     reborn = LocalSimServer(port=sim.port, log_path=tmp_path / "reborn.log")
     seen: dict[str, Any] = {}
     original_learn = trainer._learn
@@ -178,7 +159,7 @@ class Stopped(Exception):
 def test_a_full_disk_stops_chaser_train_clearly_and_resume_carries_on(tmp_path: Path) -> None:
     with LocalSimServer(log_path=tmp_path / "sim.log") as url:
         out = tmp_path / "run"
-        config = tiny_config(out, [url], 300)
+        config = tiny_train_config(out, [url], 300, seed=5)
         trainer = Trainer(config)
         first_save = trainer.save
 

@@ -21,6 +21,7 @@ import numpy as np
 import pytest
 import torch
 from gymnasium.utils.env_checker import check_env
+from training_helpers import tiny_train_config
 
 from shared_schemas.config import EnvConfig
 from trainer_client.ddpg import DDPG, DDPGConfig
@@ -31,7 +32,7 @@ from trainer_client.remote_env import RemoteChaseEnv
 from trainer_client.replay import ReplayBuffer
 from trainer_client.ship import ship
 from trainer_client.sim_client import RetryPolicy, SimClient, SimUnavailable
-from trainer_client.training import CHECKPOINT_NAME, TrainConfig, Trainer
+from trainer_client.training import CHECKPOINT_NAME, Trainer
 from trainer_client.vector_env import AllSimsUnavailable, RemoteVectorEnv
 
 FAST_RETRY = RetryPolicy(attempts=2, backoff_s=0.05, max_backoff_s=0.1)
@@ -43,30 +44,6 @@ LONG = EnvConfig(scenario="straight", lost_limit=100_000)
 def servers() -> Iterator[list[str]]:
     with LocalSimServer() as a, LocalSimServer() as b:
         yield [a, b]
-
-
-def _tiny_train_config(out: Path, sims: list[str], steps: int, **fields: object) -> TrainConfig:
-    ddpg = DDPGConfig(
-        hidden=[32, 32],
-        batch_size=16,
-        warmup_steps=32,
-        buffer_size=5000,
-        critic_warmup_updates=10,
-    )
-    return TrainConfig(
-        sims=sims,
-        envs=2,
-        steps=steps,
-        out=out,
-        seed=3,
-        threads=1,
-        checkpoint_every=100,
-        log_every=50,
-        tensorboard=False,
-        progress=False,
-        ddpg=ddpg,
-        **fields,  # type: ignore[arg-type]
-    )
 
 
 # ---- remote env and vector env -------------------------------------------------------
@@ -263,7 +240,7 @@ def _flat(state: object) -> list[object]:
 
 
 def test_checkpoint_restores_the_whole_trainer_exactly(servers: list[str], tmp_path: Path) -> None:
-    config = _tiny_train_config(tmp_path / "run", servers, steps=120)
+    config = tiny_train_config(tmp_path / "run", servers, steps=120)
     trainer = Trainer(config)
     trainer.train()
     saved = torch.load(tmp_path / "run" / CHECKPOINT_NAME, weights_only=False)
@@ -281,7 +258,7 @@ def test_checkpoint_restores_the_whole_trainer_exactly(servers: list[str], tmp_p
 
 def _train_cmd(out: Path, sims: list[str], steps: int, resume: bool = False) -> list[str]:
     config = out.parent / f"{out.name}.json"
-    tiny = _tiny_train_config(out, sims, steps).model_dump(mode="json")
+    tiny = tiny_train_config(out, sims, steps).model_dump(mode="json")
     config.write_text(json.dumps(tiny))
     cmd = [sys.executable, "-m", "chaser", "train", "--config", str(config)]
     cmd += ["--sim", ",".join(sims), "--no-progress"]
@@ -336,7 +313,7 @@ def test_killed_training_resumes_to_the_planned_step_count(
 def test_training_survives_a_sim_server_dying(servers: list[str], tmp_path: Path) -> None:
     doomed = LocalSimServer(log_path=tmp_path / "doomed.log")
     url = doomed.start()
-    config = _tiny_train_config(tmp_path / "run", [servers[0], url], steps=400)
+    config = tiny_train_config(tmp_path / "run", [servers[0], url], steps=400)
     trainer = Trainer(config)
     killer_armed = {"done": False}
     original_learn = trainer._learn
@@ -418,7 +395,7 @@ def test_vector_env_places_envs_elsewhere_when_a_server_is_full(servers: list[st
 
 def test_ship_copies_a_run_and_records_how_it_was_made(servers: list[str], tmp_path: Path) -> None:
     run = tmp_path / "run"
-    Trainer(_tiny_train_config(run, servers[:1], steps=40)).train()
+    Trainer(tiny_train_config(run, servers[:1], steps=40)).train()
     record = json.loads(
         ship(run, "chaser train --steps 40", target=tmp_path / "shipped").read_text()
     )
