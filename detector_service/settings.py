@@ -7,14 +7,12 @@ Every scalar field can also come from the environment (``shared_schemas.env_sett
 
 from __future__ import annotations
 
-from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Self
 
-from pydantic import BaseModel, ConfigDict, Field, SecretStr
+from pydantic import ConfigDict, Field, SecretStr
 
 from shared_schemas.auth import TOKEN_ENV
-from shared_schemas.env_settings import env_names, read_env
+from shared_schemas.env_settings import EnvSettings
 
 DEFAULT_PORT = 8200
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "detector.pt"
@@ -25,7 +23,7 @@ DEPLOY_FIELDS = ("host", "port", "token")
 """What a deployment must set: where the service listens and its token."""
 
 
-class DetectorServerSettings(BaseModel):
+class DetectorServerSettings(EnvSettings):
     """Defaults bind to loopback only: serving other hosts is a deliberate ``--host``.
 
     The limits bound memory before any decoding: a body is refused above
@@ -33,6 +31,9 @@ class DetectorServerSettings(BaseModel):
     ``max_pixels`` pixels is refused before it is decompressed (413), so a small
     PNG that inflates to 50 MP cannot exhaust the worker.
     """
+
+    env_prefix = ENV_PREFIX
+    env_aliases = ENV_ALIASES
 
     model_config = ConfigDict(extra="forbid")
 
@@ -54,21 +55,3 @@ class DetectorServerSettings(BaseModel):
         15, ge=1, le=3600, description="on SIGTERM, seconds in-flight requests get to finish"
     )
     access_log: bool = Field(False, description="one log line per request, with its id")
-
-    @classmethod
-    def from_env(
-        cls, overrides: Mapping[str, Any] | None = None, environ: Mapping[str, str] | None = None
-    ) -> Self:
-        """Defaults, then ``CHASER_DETECTOR_*`` / ``CHASER_TOKEN``, then ``overrides``."""
-        fields = read_env(cls, ENV_PREFIX, ENV_ALIASES, environ)
-        fields.update(overrides or {})
-        return cls.model_validate(fields)
-
-    @classmethod
-    def env_names(cls) -> dict[str, str]:
-        """Field → the environment variable it is read from."""
-        return env_names(cls, ENV_PREFIX, ENV_ALIASES)
-
-    @property
-    def token_value(self) -> str | None:
-        return self.token.get_secret_value() if self.token else None

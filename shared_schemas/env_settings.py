@@ -15,9 +15,9 @@ import os
 import types
 import typing
 from collections.abc import Mapping
-from typing import Any
+from typing import Any, ClassVar, Self
 
-from pydantic import BaseModel
+from pydantic import BaseModel, SecretStr
 
 
 def env_names(
@@ -71,3 +71,34 @@ def _is_list(annotation: Any) -> bool:
 
 def _is_model(annotation: Any) -> bool:
     return any(isinstance(a, type) and issubclass(a, BaseModel) for a in _args(annotation))
+
+
+class EnvSettings(BaseModel):
+    """A service's settings, readable from the environment by the rule above.
+
+    Subclasses name their ``env_prefix`` (``CHASER_SIM_``) and the shared names of
+    some fields (``env_aliases``: ``{"token": "CHASER_TOKEN"}``).
+    """
+
+    env_prefix: ClassVar[str] = ""
+    env_aliases: ClassVar[dict[str, str]] = {}
+
+    @classmethod
+    def from_env(
+        cls, overrides: Mapping[str, Any] | None = None, environ: Mapping[str, str] | None = None
+    ) -> Self:
+        """Defaults, then the environment, then ``overrides`` (the command line's flags)."""
+        fields = read_env(cls, cls.env_prefix, cls.env_aliases, environ)
+        fields.update(overrides or {})
+        return cls.model_validate(fields)
+
+    @classmethod
+    def env_names(cls) -> dict[str, str]:
+        """Field → the environment variable it is read from."""
+        return env_names(cls, cls.env_prefix, cls.env_aliases)
+
+    @property
+    def token_value(self) -> str | None:
+        """The bearer token, where the settings have one and it is set."""
+        token = getattr(self, "token", None)
+        return token.get_secret_value() if isinstance(token, SecretStr) else None

@@ -7,14 +7,11 @@ Every scalar field can also come from the environment (``shared_schemas.env_sett
 
 from __future__ import annotations
 
-from collections.abc import Mapping
-from typing import Any, Self
-
-from pydantic import BaseModel, ConfigDict, Field, SecretStr
+from pydantic import ConfigDict, Field, SecretStr
 
 from shared_schemas.auth import TOKEN_ENV
 from shared_schemas.config import EnvConfig
-from shared_schemas.env_settings import env_names, read_env
+from shared_schemas.env_settings import EnvSettings
 
 DEFAULT_PORT = 8100
 LOOPBACK_HOSTS = ("127.0.0.1", "localhost")
@@ -25,8 +22,11 @@ DEPLOY_FIELDS = ("host", "port", "token", "detector_url")
 """What a deployment must set: where the server listens, its token, where its detector is."""
 
 
-class SimServerSettings(BaseModel):
+class SimServerSettings(EnvSettings):
     """Defaults bind to loopback only: serving other hosts is a deliberate ``--host``."""
+
+    env_prefix = ENV_PREFIX
+    env_aliases = ENV_ALIASES
 
     model_config = ConfigDict(extra="forbid")
 
@@ -66,22 +66,3 @@ class SimServerSettings(BaseModel):
         30, ge=1, le=3600, description="on SIGTERM, seconds in-flight requests get to finish"
     )
     access_log: bool = Field(False, description="one log line per request, with its id")
-
-    @classmethod
-    def from_env(
-        cls, overrides: Mapping[str, Any] | None = None, environ: Mapping[str, str] | None = None
-    ) -> Self:
-        """Defaults, then ``CHASER_SIM_*`` / ``CHASER_TOKEN`` / ``CHASER_DETECTOR_URL``,
-        then ``overrides`` (the command line's flags)."""
-        fields = read_env(cls, ENV_PREFIX, ENV_ALIASES, environ)
-        fields.update(overrides or {})
-        return cls.model_validate(fields)
-
-    @classmethod
-    def env_names(cls) -> dict[str, str]:
-        """Field → the environment variable it is read from."""
-        return env_names(cls, ENV_PREFIX, ENV_ALIASES)
-
-    @property
-    def token_value(self) -> str | None:
-        return self.token.get_secret_value() if self.token else None

@@ -71,7 +71,7 @@ def test_discover_waits_for_enough_replicas_then_gives_up_naming_them() -> None:
 
 def test_trainer_settings_from_the_environment() -> None:
     env = TrainerSettings.from_env(
-        {
+        environ={
             "CHASER_SIMS": "dns+http://sim:8100, http://b:8100",
             "CHASER_SIMS_MIN": "4",
             "CHASER_TRAIN_STEPS": "5000",

@@ -12,14 +12,13 @@ environment, which beats ``--config`` and the defaults.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Self
+from typing import Any
 
-from pydantic import BaseModel, ConfigDict, Field, SecretStr
+from pydantic import ConfigDict, Field, SecretStr
 
 from shared_schemas.auth import TOKEN_ENV
-from shared_schemas.env_settings import env_names, read_env
+from shared_schemas.env_settings import EnvSettings
 
 ENV_PREFIX = "CHASER_TRAIN_"
 SIMS_ENV = "CHASER_SIMS"
@@ -33,8 +32,11 @@ DEPLOY_FIELDS = ("sims", "token", "out")
 """What a deployment must set: where the sims are, the token, where the run is kept."""
 
 
-class TrainerSettings(BaseModel):
+class TrainerSettings(EnvSettings):
     """The environment's part of a training run; ``None`` leaves the field to the config."""
+
+    env_prefix = ENV_PREFIX
+    env_aliases = ENV_ALIASES
 
     model_config = ConfigDict(extra="forbid")
 
@@ -51,14 +53,6 @@ class TrainerSettings(BaseModel):
     device: str | None = Field(None, description="torch device: cpu, or cuda in the CUDA image")
     threads: int | None = Field(None, ge=1, le=256, description="torch CPU threads")
     config: Path | None = Field(None, description="a TrainConfig JSON file")
-
-    @classmethod
-    def from_env(cls, environ: Mapping[str, str] | None = None) -> Self:
-        return cls.model_validate(read_env(cls, ENV_PREFIX, ENV_ALIASES, environ))
-
-    @classmethod
-    def env_names(cls) -> dict[str, str]:
-        return env_names(cls, ENV_PREFIX, ENV_ALIASES)
 
     def run_fields(self) -> dict[str, Any]:
         """The TrainConfig fields this environment sets."""
