@@ -3,7 +3,12 @@
 One set of intrinsics (fx = fy, principal point at the image centre) serves
 both the oracle (projecting the intruder's hull points) and the renderer (the
 OpenGL projection matrix is built from the same vertical FOV and aspect), so
-the oracle box and the rendered drone agree to about a pixel. The camera is
+the oracle box and the rendered drone agree to about a pixel. That needs one
+correction: PyBullet's TinyRenderer samples pixel (c, r) at the continuous point
+(c, r + 1) rather than at its centre, so everything it draws sits half a pixel right
+of and above the ideal pinhole image (measured with a cube: +0.53 px in x, -0.49 px
+in y, at 160x120 and 640x480 alike). ``project_hull`` adds that offset, so the
+oracle box describes the frame the renderer actually makes. The camera is
 fixed to the body: it pitches and rolls with it, as a real strapped-down
 camera does. Camera frame: right, up, forward; pixels: u right, v down.
 """
@@ -24,6 +29,9 @@ from sim_server.quadrotor import RigidState, Vec3
 SKY_RGB = (158, 196, 230)
 NEAR_M = 0.05
 FAR_M = 1500.0
+
+TINY_RENDERER_OFFSET_PX = (0.5, -0.5)
+"""Where the TinyRenderer draws a point, relative to the ideal pinhole projection."""
 
 PixelBox = tuple[float, float, float, float]
 """x_low, y_low, x_high, y_high in pixels (continuous: pixel i spans [i, i+1))."""
@@ -49,6 +57,9 @@ class PinholeCamera:
         self.cx = config.width / 2.0
         self.cy = config.height / 2.0
         self.vfov_deg = math.degrees(2.0 * math.atan((config.height / 2.0) / self.fy))
+        # Only the TinyRenderer's offset is measured (no EGL on the development
+        # machine); OpenGL rasterises at pixel centres, so EGL gets none.
+        self.render_offset_px = (0.0, 0.0) if config.renderer == "egl" else TINY_RENDERER_OFFSET_PX
         self.mount = mount
         tilt = math.radians(config.tilt_deg)
         # Camera axes in the body frame (x forward, y left, z up).
@@ -99,8 +110,8 @@ class PinholeCamera:
         if not front.any():
             return None
         cam = cam[front]
-        u = self.cx + self.fx * cam[:, 0] / cam[:, 2]
-        v = self.cy - self.fy * cam[:, 1] / cam[:, 2]
+        u = self.cx + self.render_offset_px[0] + self.fx * cam[:, 0] / cam[:, 2]
+        v = self.cy + self.render_offset_px[1] - self.fy * cam[:, 1] / cam[:, 2]
         x0 = max(0.0, float(u.min()))
         x1 = min(float(self.width), float(u.max()))
         y0 = max(0.0, float(v.min()))

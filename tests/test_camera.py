@@ -12,7 +12,7 @@ import pytest
 from shared_schemas.config import CameraConfig
 from sim_server.airframe import load_airframe
 from sim_server.camera import SKY_RGB, PinholeCamera
-from sim_server.quadrotor import Quadrotor, hull_points
+from sim_server.quadrotor import Quadrotor, RigidState, hull_points
 from sim_server.world import Building, World
 
 
@@ -72,6 +72,41 @@ def test_projection_matches_rendered_pixels_within_2px(world: World, seed: int) 
     assert len(xs) > 0
     rendered = (xs.min(), ys.min(), xs.max() + 1, ys.max() + 1)
     assert np.max(np.abs(np.array(box) - np.array(rendered))) <= 2.0, (box, rendered)
+
+
+@pytest.mark.parametrize("size", [(160, 120), (640, 480)])
+def test_projected_edges_are_unbiased_against_the_renderer(
+    world: World, size: tuple[int, int]
+) -> None:
+    """A cube's projected box and its rendered pixels agree on average to a fraction of
+    a pixel: the TinyRenderer's half-pixel offset is accounted for (without it every
+    edge was off by 0.5 px, a sixth of a distant drone's height)."""
+    half = 0.3
+    shape = p.createVisualShape(p.GEOM_BOX, halfExtents=[half] * 3, physicsClientId=world.client)
+    cube = p.createMultiBody(0, baseVisualShapeIndex=shape, physicsClientId=world.client)
+    corners = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * half
+    camera = PinholeCamera(CameraConfig(width=size[0], height=size[1]), (0.0, 0.0, 0.0))
+    chaser = place(world, (0.0, 0.0, 20.0), (0.0, 0.0, 0.0))
+    pose = camera.pose(chaser.read())
+    rng = np.random.default_rng(1)
+    errors = []
+    for _ in range(40):
+        position = (
+            float(rng.uniform(6, 12)),
+            float(rng.uniform(-2, 2)),
+            20 + rng.uniform(-1.5, 1.5),
+        )
+        p.resetBasePositionAndOrientation(
+            cube, position, (0, 0, 0, 1), physicsClientId=world.client
+        )
+        state = RigidState(position, (0.0, 0.0, 0.0), (1, 0, 0, 0, 1, 0, 0, 0, 1), (0.0, 0.0, 0.0))
+        box = camera.project_hull(pose, corners, state)
+        _, mask = camera.render(world.client, pose, segmentation=True)
+        assert box is not None and mask is not None
+        ys, xs = np.nonzero(mask == cube)
+        errors.append(np.array([xs.min(), ys.min(), xs.max() + 1, ys.max() + 1]) - np.array(box))
+    mean = np.mean(errors, axis=0)
+    assert np.all(np.abs(mean) < 0.15), mean
 
 
 def test_camera_rolls_with_the_body(world: World) -> None:
