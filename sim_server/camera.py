@@ -7,8 +7,8 @@ the oracle box and the rendered drone agree to about a pixel. That needs one
 correction: PyBullet's TinyRenderer samples pixel (c, r) at the continuous point
 (c, r + 1) rather than at its centre, so everything it draws sits half a pixel right
 of and above the ideal pinhole image (measured with a cube: +0.53 px in x, -0.49 px
-in y, at 160x120 and 640x480 alike). ``project_hull`` adds that offset, so the
-oracle box describes the frame the renderer actually makes. The camera is
+in y, at 160x120 and 640x480 alike; EGL has none). ``project_hull`` adds that
+offset, so the oracle box describes the frame the renderer actually makes. The camera is
 fixed to the body: it pitches and rolls with it, as a real strapped-down
 camera does. Camera frame: right, up, forward; pixels: u right, v down.
 """
@@ -57,8 +57,7 @@ class PinholeCamera:
         self.cx = config.width / 2.0
         self.cy = config.height / 2.0
         self.vfov_deg = math.degrees(2.0 * math.atan((config.height / 2.0) / self.fy))
-        # Only the TinyRenderer's offset is measured (no EGL on the development
-        # machine); OpenGL rasterises at pixel centres, so EGL gets none.
+        # EGL's OpenGL rasteriser samples pixel centres: measured unbiased as it is.
         self.render_offset_px = (0.0, 0.0) if config.renderer == "egl" else TINY_RENDERER_OFFSET_PX
         self.mount = mount
         tilt = math.radians(config.tilt_deg)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterator
+from typing import Literal
 
 import numpy as np
 import pybullet as p
@@ -13,7 +14,7 @@ from shared_schemas.config import CameraConfig
 from sim_server.airframe import load_airframe
 from sim_server.camera import SKY_RGB, PinholeCamera
 from sim_server.quadrotor import Quadrotor, RigidState, hull_points
-from sim_server.world import Building, World
+from sim_server.world import Building, World, egl_available
 
 
 @pytest.fixture
@@ -74,18 +75,34 @@ def test_projection_matches_rendered_pixels_within_2px(world: World, seed: int) 
     assert np.max(np.abs(np.array(box) - np.array(rendered))) <= 2.0, (box, rendered)
 
 
+@pytest.mark.parametrize("renderer", ["tiny", "egl"])
 @pytest.mark.parametrize("size", [(160, 120), (640, 480)])
 def test_projected_edges_are_unbiased_against_the_renderer(
-    world: World, size: tuple[int, int]
+    size: tuple[int, int], renderer: Literal["tiny", "egl"]
 ) -> None:
     """A cube's projected box and its rendered pixels agree on average to a fraction of
     a pixel: the TinyRenderer's half-pixel offset is accounted for (without it every
-    edge was off by 0.5 px, a sixth of a distant drone's height)."""
+    edge was off by 0.5 px, a sixth of a distant drone's height); EGL has none."""
+    if renderer == "egl" and not egl_available():
+        pytest.skip("needs libEGL (Debian: libegl1 libegl-mesa0 libgl1-mesa-dri)")
+    world = World(240, 60, renderer=renderer)
+    world.build([])
+    try:
+        mean = _mean_edge_error(world, size, renderer)
+    finally:
+        world.close()
+    assert np.all(np.abs(mean) < 0.15), mean
+
+
+def _mean_edge_error(
+    world: World, size: tuple[int, int], renderer: Literal["tiny", "egl"]
+) -> np.ndarray:
     half = 0.3
     shape = p.createVisualShape(p.GEOM_BOX, halfExtents=[half] * 3, physicsClientId=world.client)
     cube = p.createMultiBody(0, baseVisualShapeIndex=shape, physicsClientId=world.client)
     corners = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * half
-    camera = PinholeCamera(CameraConfig(width=size[0], height=size[1]), (0.0, 0.0, 0.0))
+    config = CameraConfig(width=size[0], height=size[1], renderer=renderer)
+    camera = PinholeCamera(config, (0.0, 0.0, 0.0))
     chaser = place(world, (0.0, 0.0, 20.0), (0.0, 0.0, 0.0))
     pose = camera.pose(chaser.read())
     rng = np.random.default_rng(1)
@@ -105,8 +122,7 @@ def test_projected_edges_are_unbiased_against_the_renderer(
         assert box is not None and mask is not None
         ys, xs = np.nonzero(mask == cube)
         errors.append(np.array([xs.min(), ys.min(), xs.max() + 1, ys.max() + 1]) - np.array(box))
-    mean = np.mean(errors, axis=0)
-    assert np.all(np.abs(mean) < 0.15), mean
+    return np.asarray(np.mean(errors, axis=0))
 
 
 def test_camera_rolls_with_the_body(world: World) -> None:
