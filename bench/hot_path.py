@@ -10,7 +10,7 @@ MessagePack:
 * ``env``: the same steps taken in this process (``ChaseEnv.step_wire``);
 * ``client_codec``: building the request and parsing the answer, in this process;
 * ``wire_and_framework`` = round trip - handler - client codec: the socket both ways,
-  gunicorn, werkzeug, and the processes taking turns on the cores;
+  the HTTP server, werkzeug, and the processes taking turns on the cores;
 * ``floor``: the round trip of ``GET /healthz``, the least a request costs.
 
 Microseconds, medians of several repeats; one JSON object. Ratios matter more than

@@ -1,6 +1,6 @@
 """Scaling out sim workers: aggregate env steps/s with 1, 2 and 4 sim servers.
 
-Prints one JSON object. Each sim server is its own gunicorn process on loopback
+Prints one JSON object. Each sim server is its own server process on loopback
 (as each would be its own container or host); one driver drives them all through
 ``RemoteVectorEnv``, exactly as ``chaser train`` does (one POST /v1/step per server
 per step, all servers at once), with seeded random actions and no learning, so the
@@ -48,7 +48,7 @@ CLOCK_TICKS = os.sysconf("SC_CLK_TCK")
 
 
 def process_tree(root: int) -> list[int]:
-    """``root`` and every process below it (a gunicorn master and its worker)."""
+    """``root`` and every process below it (a server's main process and its worker)."""
     children: dict[int, list[int]] = {}
     for stat in Path("/proc").glob("[0-9]*/stat"):
         try:

@@ -32,7 +32,12 @@ from shared_schemas.detector import (
     DetectQuery,
 )
 from shared_schemas.openapi import DETECTOR_ROUTES, build_openapi
-from shared_schemas.request_ids import REQUEST_ID, REQUEST_ID_PATTERN, install_request_ids
+from shared_schemas.request_ids import (
+    REQUEST_ID,
+    REQUEST_ID_PATTERN,
+    install_access_log,
+    install_request_ids,
+)
 from shared_schemas.responses import (
     JSON,
     error_response,
@@ -80,6 +85,8 @@ def create_app(
         return response
 
     install_request_ids(app)
+    if settings.access_log:
+        install_access_log(app, logging.getLogger(f"{log.name}.access"))
     install_bearer_auth(app, settings.token_value, public=(HEALTH_PATH,))
 
     @app.errorhandler(ServiceError)

@@ -29,7 +29,7 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
     defaults = DetectorServerSettings()
     serve = sub.add_parser(
         "serve",
-        help="serve the detector over HTTP (gunicorn)",
+        help="serve the detector over HTTP (granian)",
         description="Flags beat the environment (CHASER_DETECTOR_HOST, CHASER_DETECTOR_PORT, "
         "CHASER_DETECTOR_WEIGHTS, ..., CHASER_TOKEN), which beats the defaults.",
     )

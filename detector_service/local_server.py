@@ -1,7 +1,7 @@
 """Start a detector service on this machine, on a free loopback port, for as long as needed.
 
 For the integration tests and ``bench/detector.py``, which want the real thing (a
-gunicorn process answering over TCP), not an in-process test client.
+server process answering over TCP), not an in-process test client.
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Prometheus metrics of one detector worker (its own registry, so apps never collide).
 
-With several gunicorn workers each keeps its own counts and ``/metrics`` shows the
+With several worker processes each keeps its own counts and ``/metrics`` shows the
 worker that answered (its pid is the ``worker`` gauge): scrape per instance, or run
 one worker with more threads (the default) when exact counts matter.
 """

@@ -40,8 +40,8 @@ class DetectorServerSettings(EnvSettings):
     host: str = "127.0.0.1"
     port: int = Field(DEFAULT_PORT, ge=0, le=65535)
     weights: Path = DEFAULT_WEIGHTS
-    workers: int = Field(1, ge=1, le=64, description="gunicorn worker processes")
-    threads: int = Field(4, ge=1, le=256, description="gunicorn gthread threads per worker")
+    workers: int = Field(1, ge=1, le=64, description="worker processes")
+    threads: int = Field(4, ge=1, le=256, description="app threads per worker")
     torch_threads: int = Field(1, ge=1, le=256, description="torch intra-op threads per worker")
     max_body_bytes: int = Field(16 << 20, ge=1024, description="larger bodies get 413")
     max_pixels: int = Field(

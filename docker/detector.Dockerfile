@@ -1,5 +1,5 @@
 # syntax=docker/dockerfile:1
-# chaser detector service: the CenterNet-style drone detector over HTTP (gunicorn,
+# chaser detector service: the CenterNet-style drone detector over HTTP (granian,
 # 1 worker x 4 threads x 1 torch thread by default; stateless, so any replica count).
 #   docker build -f docker/detector.Dockerfile -t chaser-detector .
 ARG PYTHON_VERSION=3.11

@@ -1,5 +1,5 @@
 # syntax=docker/dockerfile:1
-# chaser sim server: PyBullet envs over HTTP, one gunicorn process (1 worker, 8 threads).
+# chaser sim server: PyBullet envs over HTTP, one granian worker process (8 threads).
 # One container is about one core: scale with `docker compose up --scale sim=N` or more
 # Kubernetes replicas, never with more processes per container (envs live in memory).
 #   docker build -f docker/sim.Dockerfile -t chaser-sim .
@@ -41,6 +41,6 @@ EXPOSE 8100
 HEALTHCHECK --interval=10s --timeout=5s --start-period=30s --retries=3 \
     CMD ["python", "-m", "chaser.healthcheck", "sim"]
 
-# gunicorn drains in-flight steps on SIGTERM (CHASER_SIM_GRACEFUL_TIMEOUT_S, 30 s).
+# The server drains in-flight steps on SIGTERM (CHASER_SIM_GRACEFUL_TIMEOUT_S, 30 s).
 STOPSIGNAL SIGTERM
 CMD ["chaser", "sim", "serve"]

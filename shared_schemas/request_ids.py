@@ -13,6 +13,7 @@ import contextvars
 import logging
 import re
 import sys
+import time
 import uuid
 
 from flask import Flask, Response, g, request
@@ -22,8 +23,6 @@ REQUEST_ID_PATTERN = re.compile(r"[A-Za-z0-9._:-]{1,128}")
 """A caller's id is echoed only if it is this tame; otherwise the service makes one."""
 NO_REQUEST = "-"
 LOG_FORMAT = "%(asctime)s [%(process)d] %(levelname)s %(name)s rid=%(request_id)s: %(message)s"
-ACCESS_LOG_FORMAT = '%(h)s "%(r)s" %(s)s %(b)s %(M)sms rid=%({x-request-id}o)s'
-"""gunicorn's access line, with the id the app put in the response header."""
 
 current_request_id: contextvars.ContextVar[str | None] = contextvars.ContextVar(
     "chaser_request_id", default=None
@@ -59,6 +58,35 @@ def install_request_ids(app: Flask) -> None:
         token = g.pop("request_id_token", None)
         if token is not None:
             current_request_id.reset(token)
+
+
+def install_access_log(app: Flask, log: logging.Logger) -> None:
+    """One ``log`` line per answered request: client, request line, status, bytes, time.
+
+    Written by the app rather than the HTTP server, so the line carries the id the
+    app assigned (in the ``rid=`` of every line, as the log format puts it) and looks
+    the same whichever server runs the app. Register after ``install_request_ids``.
+    """
+
+    @app.before_request
+    def _start_clock() -> None:
+        g.access_started = time.perf_counter()
+
+    @app.after_request
+    def _log_access(response: Response) -> Response:
+        ms = 1000.0 * (time.perf_counter() - g.get("access_started", time.perf_counter()))
+        target = request.full_path.rstrip("?")
+        size = response.calculate_content_length()
+        log.info(
+            '%s "%s %s" %s %s %.2fms',
+            request.remote_addr or "-",
+            request.method,
+            target,
+            response.status_code,
+            "-" if size is None else size,
+            ms,
+        )
+        return response
 
 
 class RequestIdFilter(logging.Filter):

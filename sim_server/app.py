@@ -20,7 +20,7 @@ from shared_schemas.auth import HEALTH_PATH, install_bearer_auth
 from shared_schemas.config import DetectorLink, EnvConfig, ScenarioName
 from shared_schemas.encoding import MSGPACK, MSGPACK_TYPES
 from shared_schemas.openapi import SIM_ROUTES, build_openapi
-from shared_schemas.request_ids import install_request_ids
+from shared_schemas.request_ids import install_access_log, install_request_ids
 from shared_schemas.responses import (
     JSON,
     error_response,
@@ -165,6 +165,8 @@ def create_app(settings: SimServerSettings | None = None) -> Flask:
         return response
 
     install_request_ids(app)
+    if settings.access_log:
+        install_access_log(app, logging.getLogger(f"{log.name}.access"))
     install_bearer_auth(app, settings.token_value, public=(HEALTH_PATH, VIEW_PATH))
 
     @app.errorhandler(SimError)

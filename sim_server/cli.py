@@ -18,14 +18,14 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
 
     serve = sim_sub.add_parser(
         "serve",
-        help="serve envs over HTTP (gunicorn, one process)",
+        help="serve envs over HTTP (granian, one process)",
         description="Flags beat the environment (CHASER_SIM_HOST, CHASER_SIM_PORT, "
         "CHASER_SIM_THREADS, ..., CHASER_TOKEN, CHASER_DETECTOR_URL), which beats the defaults.",
     )
     defaults = SimServerSettings()
     serve.add_argument("--host", help=f"bind address (default {defaults.host}: loopback only)")
     serve.add_argument("--port", type=int, help=f"default {DEFAULT_PORT}")
-    serve.add_argument("--threads", type=int, help=f"gunicorn threads (default {defaults.threads})")
+    serve.add_argument("--threads", type=int, help=f"app threads (default {defaults.threads})")
     serve.add_argument("--max-envs", type=int, help=f"default {defaults.max_envs}")
     serve.add_argument("--env-ttl", type=float, help=f"seconds (default {defaults.env_ttl_s:g})")
     serve.add_argument("--reap-interval", type=float, help="seconds")

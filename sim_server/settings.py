@@ -32,7 +32,7 @@ class SimServerSettings(EnvSettings):
 
     host: str = "127.0.0.1"
     port: int = Field(DEFAULT_PORT, ge=0, le=65535)
-    threads: int = Field(8, ge=1, le=256, description="gunicorn gthread threads")
+    threads: int = Field(8, ge=1, le=256, description="app threads of the one worker process")
     max_envs: int = Field(64, ge=1, le=4096)
     env_ttl_s: float = Field(900.0, gt=0.0, description="idle envs are closed after this")
     reap_interval_s: float = Field(5.0, gt=0.0)

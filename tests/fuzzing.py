@@ -43,8 +43,8 @@ MAX_SECONDS = 300.0
 REQUEST_TIMEOUT_S = 30.0
 MODES = (GenerationMode.POSITIVE, GenerationMode.NEGATIVE)
 FRONT_DOOR_STATUSES = (414, 431)
-"""gunicorn's own answers to a request line or header over its limits (4094 / 8190 bytes),
-sent before the app runs, so in gunicorn's HTML rather than an ``ErrorBody``."""
+"""The HTTP server's own answers to a request line or headers over its limits (granian:
+about 400 KB of head), sent before the app runs, so without an ``ErrorBody``."""
 
 
 @schemathesis.serializer(*MSGPACK_TYPES)

@@ -1,4 +1,4 @@
-"""Integration tests of the sim server's HTTP API against real gunicorn processes.
+"""Integration tests of the sim server's HTTP API against real server processes.
 
 Two servers are started once for the module with ``LocalSimServer`` on free loopback
 ports: a normal one (default settings) and a "tight" one (2 envs, 1 s TTL, 0.2 s reap

@@ -1,4 +1,4 @@
-"""The shared bearer token (``CHASER_TOKEN``) on real gunicorn servers over loopback.
+"""The shared bearer token (``CHASER_TOKEN``) on real servers over loopback.
 
 Servers started once for the module: a detector and a sim that both hold the token
 (the sim's default detector is that detector), and a sim without a token pointed at

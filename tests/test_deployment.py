@@ -220,7 +220,7 @@ def test_dockerfile_instructions(service: str) -> None:
     assert command[0] == "chaser"
     build_parser().parse_args(command[1:])
     if service != "trainer":
-        assert image.one("STOPSIGNAL") == "SIGTERM", "gunicorn drains on SIGTERM"
+        assert image.one("STOPSIGNAL") == "SIGTERM", "the server drains on SIGTERM"
 
 
 @pytest.mark.parametrize("service", ["sim", "detector"])

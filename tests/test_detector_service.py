@@ -1,4 +1,4 @@
-"""The detector service over a real loopback gunicorn server, its client, its image checks.
+"""The detector service over a real loopback server, its client, its image checks.
 
 One server is started for the module with ``LocalDetectorServer`` on a free port,
 serving a freshly initialised (seeded) ``CenterNet`` saved to a temp dir, with tight
@@ -40,7 +40,7 @@ from detector_service.errors import BadImage, ImageTooLarge
 from detector_service.images import decode_encoded, jpeg_size, png_size
 from detector_service.local_server import LocalDetectorServer
 from detector_service.model import Detector, load_weights
-from detector_service.serve import gunicorn_options
+from detector_service.serve import server as http_server
 from detector_service.service import clip
 from detector_service.settings import DetectorServerSettings
 from shared_schemas.detector import BatchDetectResponse, DetectResponse
@@ -773,9 +773,9 @@ def test_defaults_bind_loopback_one_worker_one_torch_thread() -> None:
     assert settings.host == "127.0.0.1"
     assert settings.port == 8200
     assert settings.torch_threads == 1
-    options = gunicorn_options(settings.model_copy(update={"workers": 3, "threads": 2}))
-    assert options["bind"] == "127.0.0.1:8200"
-    assert (options["workers"], options["threads"], options["worker_class"]) == (3, 2, "gthread")
+    http, _ = http_server(settings.model_copy(update={"workers": 3, "threads": 2}))
+    assert (http.bind_addr, http.bind_port) == ("127.0.0.1", 8200)
+    assert (http.workers, http.blocking_threads) == (3, 2)
 
 
 def test_serve_refuses_missing_weights_clearly(

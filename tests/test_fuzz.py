@@ -1,6 +1,6 @@
 """schemathesis against each service's own ``/openapi.json``: zero 5xx is the bar.
 
-Real gunicorn servers on free loopback ports. The default run sends
+Real servers on free loopback ports. The default run sends
 ``CHASER_FUZZ_REQUESTS`` (100) generated requests per service with seed
 ``CHASER_FUZZ_SEED`` (0), so CI is quick and repeatable; ``make fuzz`` sends 1 000
 per service with a fresh seed. Every answer must be below 500, and every 4xx an

@@ -1,6 +1,6 @@
 """The MAVLink bridge (``chaser fly``) flying real vehicles over loopback MAVLink.
 
-* The shipped policy flies a real sim server's vehicle endpoint (gunicorn process,
+* The shipped policy flies a real sim server's vehicle endpoint (server process,
   ``--mavlink udpout``) with the oracle box read over REST: it must keep the
   intruder in view on a short straight-flight chase, at the loop rate asked for.
 * A stalled box source makes it hover and then land; a vanished vehicle is a lost

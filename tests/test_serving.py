@@ -1,6 +1,6 @@
-"""Serving for real: gunicorn settings, graceful shutdown, request ids in both services' logs.
+"""Serving for real: server settings, graceful shutdown, request ids in both services' logs.
 
-Real gunicorn processes on loopback. The graceful-shutdown test sends SIGTERM while a
+Real granian processes on loopback. The graceful-shutdown test sends SIGTERM while a
 slow request (a 1920x1440 frame, rendered and PNG-encoded) is in flight and checks
 the request still gets its whole answer and the server then exits cleanly by itself.
 """
@@ -18,10 +18,10 @@ import numpy as np
 import pytest
 
 from detector_service.local_server import LocalDetectorServer
-from detector_service.serve import gunicorn_options as detector_options
+from detector_service.serve import server as detector_server
 from detector_service.settings import DetectorServerSettings
 from shared_schemas.config import EnvConfig
-from sim_server.serve import gunicorn_options as sim_options
+from sim_server.serve import server as sim_server
 from sim_server.settings import SimServerSettings
 from trainer_client.local_server import LocalSimServer
 from trainer_client.sim_client import SimClient
@@ -29,18 +29,16 @@ from trainer_client.sim_client import SimClient
 BIG_CAMERA = {"width": 1920, "height": 1440}
 
 
-def test_gunicorn_settings_keep_envs_in_one_process() -> None:
-    sim = sim_options(SimServerSettings(threads=6, graceful_timeout_s=12))
-    assert sim["workers"] == 1, "envs live in one process's memory"
-    assert (sim["worker_class"], sim["threads"]) == ("gthread", 6)
-    assert sim["graceful_timeout"] == 12
-    assert sim["control_socket_disable"], "two services on one host must not clash"
-    assert sim["bind"] == "127.0.0.1:8100", "loopback unless told otherwise"
-    assert sim["accesslog"] is None
-    assert sim_options(SimServerSettings(access_log=True))["accesslog"] == "-"
-    det = detector_options(DetectorServerSettings(workers=2))
-    assert det["workers"] == 2 and det["control_socket_disable"]
-    assert det["bind"].startswith("127.0.0.1:")
+def test_server_settings_keep_envs_in_one_process(fresh_weights: Path) -> None:
+    sim, loader = sim_server(SimServerSettings(threads=6, graceful_timeout_s=12))
+    assert sim.workers == 1, "envs live in one process's memory"
+    assert sim.blocking_threads == 6
+    assert sim.workers_kill_timeout == 12
+    assert (sim.bind_addr, sim.bind_port) == ("127.0.0.1", 8100), "loopback unless told otherwise"
+    assert not sim.log_access, "the app writes its own access lines"
+    assert callable(loader)
+    det, _ = detector_server(DetectorServerSettings(workers=2, weights=fresh_weights))
+    assert det.workers == 2 and det.bind_addr == "127.0.0.1"
 
 
 def test_sigterm_lets_the_request_in_flight_finish(tmp_path: Path) -> None:
@@ -74,7 +72,7 @@ def test_sigterm_lets_the_request_in_flight_finish(tmp_path: Path) -> None:
     finally:
         server.kill()
     log = (tmp_path / "sim.log").read_text()
-    assert "Handling signal: term" in log
+    assert "Shutting down granian" in log
 
 
 def test_request_ids_reach_both_services_logs(fresh_weights: Path, tmp_path: Path) -> None:
@@ -92,10 +90,12 @@ def test_request_ids_reach_both_services_logs(fresh_weights: Path, tmp_path: Pat
             status, headers = _post(client, path, body, {"X-Request-ID": "no spaces allowed"})
             assert status == 200 and re.fullmatch(r"[0-9a-f]{32}", headers["x-request-id"])
             replaced = headers["x-request-id"]
-            time.sleep(0.3)  # gunicorn writes the access line after the answer
+            time.sleep(0.3)  # the log line may reach the file just after the answer
     sim_text, det_text = sim_log.read_text(), det_log.read_text()
-    assert re.search(r"POST /v1/envs/\w+/reset .*rid=trace-7\.a", sim_text), sim_text[-2000:]
-    assert re.search(r"POST /v1/detect\?.*rid=trace-7\.a", det_text), "the id went along"
+    assert re.search(r"rid=trace-7\.a: .*\"POST /v1/envs/\w+/reset\" 200", sim_text), sim_text[
+        -2000:
+    ]
+    assert re.search(r"rid=trace-7\.a: .*\"POST /v1/detect\?", det_text), "the id went along"
     assert f"rid={replaced}" in sim_text and f"rid={replaced}" in det_text
 
 

@@ -1,7 +1,7 @@
 """Start a sim server on this machine, on a free loopback port, for as long as needed.
 
 Used by ``chaser demo``, the benchmarks and the integration tests: all of them
-want a real server process (gunicorn) rather than an in-process test client.
+want a real server process (granian) rather than an in-process test client.
 """
 
 from __future__ import annotations
@@ -60,7 +60,7 @@ class LocalService:
 
     def start(self) -> str:
         log = open(self.log_path, "ab") if self.log_path else subprocess.DEVNULL  # noqa: SIM115
-        # Its own process group, so ``kill`` takes gunicorn's workers down with the master.
+        # Its own process group, so ``kill`` takes the server's worker down with its main process.
         self.process = subprocess.Popen(
             [*self.command(), *self.extra_args],
             stdout=log,
