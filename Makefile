@@ -49,6 +49,7 @@ bench: venv
 	$(BIN)/python bench/detector.py
 	$(BIN)/python bench/load.py
 	$(BIN)/python bench/hot_path.py
+	$(BIN)/python bench/servers.py
 	$(BIN)/python bench/peers.py
 
 # Aggregate env steps/s with 1, 2 and 4 sim servers, oracle and vision (about 3 min).
@@ -74,7 +75,7 @@ policy: venv
 # Generate the detector's data, train the shipped detector weights and write their model
 # card with the measured oracle noise (about 12 + 40 + 1 min on 2 cores).
 DETECTOR_DATA_CMD := chaser detector dataset --out data/detector --train 12000 --val 600 --test 2000 --seed 0
-DETECTOR_TRAIN_CMD := chaser detector train --data data/detector --out detector_service/weights/detector.pt --epochs 12 --batch 32 --lr 3e-3 --seed 0 --threads 2 --max-minutes 50 --eval-split val
+DETECTOR_TRAIN_CMD := chaser detector train --data data/detector --out detector_service/weights/detector.pt --epochs 16 --batch 32 --lr 3e-3 --seed 0 --threads 2 --max-minutes 50 --eval-split val
 detector: venv
 	$(BIN)/$(DETECTOR_DATA_CMD)
 	$(BIN)/$(DETECTOR_TRAIN_CMD)

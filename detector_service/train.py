@@ -533,7 +533,10 @@ def evaluate(
       a fraction of the true box's size (what ``OracleNoise.edge_jitter`` mimics);
     * ``by_distance`` (0-10, 10-20, 20+ m) and ``by_condition`` (fog / clear,
       night / day) and ``by_resolution`` (WxH), each with the same keys;
-      ``negative_false_alarm_rate`` is the share of empty frames with any box.
+      ``negative_false_alarm_rate`` is the share of empty frames with any box;
+    * ``vs_hull``: the same scores against the oracle's hull boxes (``hull_box_px`` in
+      the meta) instead of the labels, overall and by resolution: what the sim's
+      ``detector`` mode compares against, where the labels are the drone's pixels.
     """
     if threads is not None:
         torch.set_num_threads(threads)
@@ -544,6 +547,8 @@ def evaluate(
     by_distance = {name: _Tally() for name, _, _ in DISTANCE_BUCKETS}
     by_condition = {name: _Tally() for name in ("fog", "clear", "night", "day")}
     by_resolution: dict[str, _Tally] = {}
+    hull_overall = _Tally()
+    hull_by_resolution: dict[str, _Tally] = {}
     negatives = false_alarms = 0
     start = time.perf_counter()
     for i, record in enumerate(data.records):
@@ -557,6 +562,10 @@ def evaluate(
         by_condition["night" if record.get("night") else "day"].add(truths, dets)
         size = f"{record['width']}x{record['height']}"
         by_resolution.setdefault(size, _Tally()).add(truths, dets)
+        hull = record.get("hull_box_px")
+        hull_truths = [tuple(hull)] if hull is not None else []
+        hull_overall.add(hull_truths, dets)
+        hull_by_resolution.setdefault(size, _Tally()).add(hull_truths, dets)
         if not truths:
             negatives += 1
             false_alarms += bool(dets)
@@ -570,6 +579,10 @@ def evaluate(
         "by_distance": {k: v.result() for k, v in by_distance.items()},
         "by_condition": {k: v.result() for k, v in by_condition.items()},
         "by_resolution": {k: v.result() for k, v in sorted(by_resolution.items())},
+        "vs_hull": {
+            **hull_overall.result(),
+            "by_resolution": {k: v.result() for k, v in sorted(hull_by_resolution.items())},
+        },
         "ms_per_frame": round(1000 * seconds / max(len(data), 1), 3),
     }
 

@@ -83,6 +83,35 @@ def test_labels_round_trip_to_oracle_boxes(dataset: tuple[Path, dict[str, Any]])
             assert abs(got - want) <= 1.0
 
 
+def test_labels_are_the_drones_pixels_near_its_hull(
+    dataset: tuple[Path, dict[str, Any]],
+) -> None:
+    """The label is the box of the intruder's rendered pixels: whole pixels, inside or
+    within a pixel of the oracle's hull box (thin parts are not drawn at a distance)."""
+    out, _ = dataset
+    positives = [r for r in all_records(out) if r["positive"]]
+    for r in positives:
+        assert r["label"] == "pixels"
+        box, hull = r["box_px"], r["hull_box_px"]
+        assert all(float(v).is_integer() for v in box), box
+        assert box[0] >= hull[0] - 1.0 and box[1] >= hull[1] - 1.0, (box, hull)
+        assert box[2] <= hull[2] + 1.0 and box[3] <= hull[3] + 1.0, (box, hull)
+    for r in all_records(out):
+        if not r["positive"]:
+            assert r["hull_box_px"] is None
+
+
+def test_hull_labels_on_request(tmp_path: Path) -> None:
+    config = small_config(tmp_path / "hull").model_copy(
+        update={"label": "hull", "val": 0, "test": 0}
+    )
+    generate(config)
+    positives = [r for r in records(config.out, "train") if r["positive"]]
+    assert positives
+    for r in positives:
+        assert r["label"] == "hull" and r["box_px"] == r["hull_box_px"]
+
+
 def test_yolo_line_round_trip_exactly(tmp_path: Path) -> None:
     box = (12.25, 30.5, 47.75, 61.0)
     line = yolo_line(box, 320, 240)

@@ -149,7 +149,7 @@ def test_tiny_training_and_evaluation(tiny_dataset: Path, tmp_path: Path) -> Non
     config = TrainDetectorConfig(
         data=tiny_dataset,
         out=out,
-        epochs=20,
+        epochs=30,
         batch=4,
         lr=5e-3,
         threads=2,
@@ -158,7 +158,7 @@ def test_tiny_training_and_evaluation(tiny_dataset: Path, tmp_path: Path) -> Non
     )
     summary = train(config)
     assert out.is_file()
-    assert summary["steps"] == 40
+    assert summary["steps"] == 60
     losses = summary["step_losses"]
     assert np.mean(losses[-4:]) < 0.6 * np.mean(losses[:4])
     report = evaluate(out, tiny_dataset, "test", threshold=0.05)

@@ -30,11 +30,13 @@ FRESH_FRAMES = 400
 CARD_MARGIN = 0.08
 """How far below the card's test-split figure fresh frames may fall (400 frames: the
 rate's standard error is about 2.5 points)."""
-DETECTION_RATE_FLOOR = 0.5
-"""Of the held-out frames (3-30 m, 2-3 px tall boxes): far below the issue's 99.5 %
-target, which these weights miss; the README says why."""
+DETECTION_RATE_FLOOR = 0.7
+"""Of the held-out frames (3-30 m, boxes 2-10 px tall, labelled with the drone's own
+pixels): the card says 80 %, below the issue's 99.5 % target, which these weights
+miss; the README says why."""
 CHASE_DETECTION_FLOOR = 0.75
-"""Of the frames of a real chase, where the intruder is closer (boxes ~5 px tall)."""
+"""Of the frames of a real chase at 320x240, scored against the oracle's hull boxes
+(boxes ~5 px tall; 81-94 % measured on seeds 11-13)."""
 
 
 @pytest.fixture(scope="module")
