@@ -13,7 +13,7 @@ import time
 
 import orjson
 import torch
-from flask import Flask, Response, g, request
+from flask import Flask, Response, request
 
 from detector_service.errors import BatchTooLarge, ServiceError, UnsupportedMediaType
 from detector_service.images import decode_body, decode_raw
@@ -35,8 +35,8 @@ from shared_schemas.openapi import DETECTOR_ROUTES, build_openapi
 from shared_schemas.request_ids import (
     REQUEST_ID,
     REQUEST_ID_PATTERN,
-    install_access_log,
     install_request_ids,
+    install_request_timing,
 )
 from shared_schemas.responses import (
     JSON,
@@ -74,19 +74,9 @@ def create_app(
 
     # ---- cross-cutting ----------------------------------------------------------------
 
-    @app.before_request
-    def _start() -> None:
-        g.started = time.perf_counter()
-
-    @app.after_request
-    def _record(response: Response) -> Response:
-        rule = request.url_rule.rule if request.url_rule is not None else "unmatched"
-        metrics.observe(rule, response.status_code, time.perf_counter() - g.get("started", 0.0))
-        return response
-
+    access_log = logging.getLogger(f"{log.name}.access") if settings.access_log else None
+    install_request_timing(app, metrics.observe, access_log)
     install_request_ids(app)
-    if settings.access_log:
-        install_access_log(app, logging.getLogger(f"{log.name}.access"))
     install_bearer_auth(app, settings.token_value, public=(HEALTH_PATH,))
 
     @app.errorhandler(ServiceError)

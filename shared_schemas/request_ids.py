@@ -1,4 +1,5 @@
-"""Request ids: one per request, echoed in ``X-Request-ID``, in every log line it causes.
+"""Request ids: one per request, echoed in ``X-Request-ID``, in every log line it causes;
+and the one clock per request that a service's metrics and access log read.
 
 A caller may send its own id (a tame one is kept, anything else is replaced), so a
 trainer's or a proxy's id follows the request into the service's logs. The id of
@@ -15,6 +16,7 @@ import re
 import sys
 import time
 import uuid
+from collections.abc import Callable
 
 from flask import Flask, Response, g, request
 
@@ -40,7 +42,7 @@ def request_id_header() -> dict[str, str]:
 
 
 def install_request_ids(app: Flask) -> None:
-    """Give every request of ``app`` an id; register this before any other hook."""
+    """Give every request of ``app`` an id; register it before every hook but the clock."""
 
     @app.before_request
     def _assign() -> None:
@@ -60,32 +62,41 @@ def install_request_ids(app: Flask) -> None:
             current_request_id.reset(token)
 
 
-def install_access_log(app: Flask, log: logging.Logger) -> None:
-    """One ``log`` line per answered request: client, request line, status, bytes, time.
+def install_request_timing(
+    app: Flask,
+    observe: Callable[[str, int, float], None],
+    access_log: logging.Logger | None = None,
+) -> None:
+    """Time every request of ``app`` once and hand the result to what wants it.
 
-    Written by the app rather than the HTTP server, so the line carries the id the
-    app assigned (in the ``rid=`` of every line, as the log format puts it) and looks
-    the same whichever server runs the app. Register after ``install_request_ids``.
+    ``observe(route rule, status, seconds)`` gets every answer (the service's
+    metrics). With ``access_log``, each answer is also one line there: client,
+    request line, status, bytes, time. That line is written by the app rather than
+    the HTTP server, so it carries the id the app assigned (the ``rid=`` of every
+    line, as the log format puts it) and looks the same whichever server runs the
+    app. Register this first, so the clock starts before any other hook.
     """
 
     @app.before_request
     def _start_clock() -> None:
-        g.access_started = time.perf_counter()
+        g.started = time.perf_counter()
 
     @app.after_request
-    def _log_access(response: Response) -> Response:
-        ms = 1000.0 * (time.perf_counter() - g.get("access_started", time.perf_counter()))
-        target = request.full_path.rstrip("?")
-        size = response.calculate_content_length()
-        log.info(
-            '%s "%s %s" %s %s %.2fms',
-            request.remote_addr or "-",
-            request.method,
-            target,
-            response.status_code,
-            "-" if size is None else size,
-            ms,
-        )
+    def _finish(response: Response) -> Response:
+        seconds = time.perf_counter() - g.get("started", 0.0)
+        rule = request.url_rule.rule if request.url_rule is not None else "unmatched"
+        observe(rule, response.status_code, seconds)
+        if access_log is not None:
+            size = response.calculate_content_length()
+            access_log.info(
+                '%s "%s %s" %s %s %.2fms',
+                request.remote_addr or "-",
+                request.method,
+                request.full_path.rstrip("?"),
+                response.status_code,
+                "-" if size is None else size,
+                1000.0 * seconds,
+            )
         return response
 
 

@@ -8,11 +8,10 @@ parser), answers are serialised by them; every error leaves as an
 from __future__ import annotations
 
 import logging
-import time
 from typing import TypeVar
 
 import orjson
-from flask import Flask, Response, current_app, g, request
+from flask import Flask, Response, current_app, request
 from pydantic import BaseModel
 
 from shared_schemas import encoding
@@ -20,7 +19,7 @@ from shared_schemas.auth import HEALTH_PATH, install_bearer_auth
 from shared_schemas.config import DetectorLink, EnvConfig, ScenarioName
 from shared_schemas.encoding import MSGPACK, MSGPACK_TYPES
 from shared_schemas.openapi import SIM_ROUTES, build_openapi
-from shared_schemas.request_ids import install_access_log, install_request_ids
+from shared_schemas.request_ids import install_request_ids, install_request_timing
 from shared_schemas.responses import (
     JSON,
     error_response,
@@ -154,19 +153,9 @@ def create_app(settings: SimServerSettings | None = None) -> Flask:
 
     # ---- cross-cutting ----------------------------------------------------------------
 
-    @app.before_request
-    def _start_timer() -> None:
-        g.started = time.perf_counter()
-
-    @app.after_request
-    def _record(response: Response) -> Response:
-        rule = request.url_rule.rule if request.url_rule is not None else "unmatched"
-        metrics.observe(rule, response.status_code, time.perf_counter() - g.get("started", 0.0))
-        return response
-
+    access_log = logging.getLogger(f"{log.name}.access") if settings.access_log else None
+    install_request_timing(app, metrics.observe, access_log)
     install_request_ids(app)
-    if settings.access_log:
-        install_access_log(app, logging.getLogger(f"{log.name}.access"))
     install_bearer_auth(app, settings.token_value, public=(HEALTH_PATH, VIEW_PATH))
 
     @app.errorhandler(SimError)
