@@ -23,7 +23,6 @@ import json
 import os
 import platform
 import statistics
-import subprocess
 import sys
 import time
 from collections.abc import Callable
@@ -32,8 +31,8 @@ from contextlib import ExitStack
 import numpy as np
 
 from shared_schemas.config import EnvConfig
-from trainer_client.local_server import START_TIMEOUT_S, LocalSimServer, free_port
-from trainer_client.sim_client import RetryPolicy, SimClient, SimUnavailable
+from trainer_client.local_server import LocalSimServer
+from trainer_client.sim_client import SimClient
 
 CONFIG = EnvConfig(seed=0, lost_limit=100_000, max_steps=1_000_000)
 BATCH = 16
@@ -64,35 +63,16 @@ GUNICORN = [
 ]
 
 
-class ArgvServer:
-    """A server started as ``python ARGS`` with the free port put in for ``{port}``."""
+class ArgvServer(LocalSimServer):
+    """The sim app under another server: ``python ARGS``, this server's free port put in
+    for ``{port}``; started, health-checked and stopped as the project's own is."""
 
     def __init__(self, args: list[str]) -> None:
-        self.port = free_port()
-        self.args = [a.replace(PORT, str(self.port)) for a in args]
-        self.url = f"http://127.0.0.1:{self.port}"
-        self.process: subprocess.Popen[bytes] | None = None
+        super().__init__()
+        self.args = args
 
-    def __enter__(self) -> str:
-        self.process = subprocess.Popen(
-            [sys.executable, *self.args],
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL,
-        )
-        deadline = time.monotonic() + START_TIMEOUT_S
-        while time.monotonic() < deadline:
-            with SimClient(self.url, timeout_s=2.0, retry=RetryPolicy(attempts=1)) as client:
-                try:
-                    client.health()
-                    return self.url
-                except SimUnavailable:
-                    time.sleep(0.1)
-        raise RuntimeError(f"server on {self.url} did not start")
-
-    def __exit__(self, *exc: object) -> None:
-        if self.process is not None:
-            self.process.terminate()
-            self.process.wait(timeout=15)
+    def command(self) -> list[str]:
+        return [sys.executable, *(a.replace(PORT, str(self.port)) for a in self.args)]
 
 
 class Driver:

@@ -48,7 +48,7 @@ import pybullet as p
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from shared_schemas.config import CameraConfig, EnvConfig, SpawnConfig
-from sim_server.camera import FAR_M, NEAR_M, PixelBox
+from sim_server.camera import FAR_M, NEAR_M, PixelBox, pixel_box
 from sim_server.env import ChaseEnv
 
 SPLITS = ("train", "val", "test")
@@ -198,14 +198,6 @@ def _uniform(rng: np.random.Generator, r: Sequence[float]) -> float:
 
 def _integer(rng: np.random.Generator, r: Sequence[int]) -> int:
     return int(rng.integers(r[0], r[1] + 1))
-
-
-def pixel_box(seg: np.ndarray, body: int) -> PixelBox | None:
-    """The box around ``body``'s pixels in a segmentation mask (pixel edges), or None."""
-    ys, xs = np.nonzero(seg == body)
-    if xs.size == 0:
-        return None
-    return (float(xs.min()), float(ys.min()), float(xs.max() + 1), float(ys.max() + 1))
 
 
 def _render(

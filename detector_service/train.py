@@ -1,12 +1,12 @@
 """Training and evaluation of the CenterNet-style detector on a YOLO-layout dataset.
 
-Why native sizes: the dataset mixes 320x240 and 160x120 frames, and the service sees
-both. The model is fully convolutional, so training batches each hold frames of one
+Why native sizes: the dataset mixes 640x480, 320x240 and 160x120 frames, and the
+service sees them all. The model is fully convolutional, so training batches each hold frames of one
 resolution (``ResolutionBatchSampler``) and every frame is seen at the scale it will
 be seen at in deployment: no letterbox, no resampling, no box rescaling.
 
 Why crops: larger frames are trained as ``crop``-sized windows that hold the whole
-box. A 320x240 frame then costs what a 160x120 one does, yet still shows the model
+box. A 640x480 frame then costs what a 160x120 one does, yet still shows the model
 the larger drones that resolution sees; evaluation always runs on whole frames.
 
 Targets follow CenterNet: a Gaussian peak (1.0 at the centre cell, radius from the

@@ -37,6 +37,14 @@ PixelBox = tuple[float, float, float, float]
 """x_low, y_low, x_high, y_high in pixels (continuous: pixel i spans [i, i+1))."""
 
 
+def pixel_box(seg: np.ndarray, body: int) -> PixelBox | None:
+    """The box around ``body``'s pixels in a segmentation mask (pixel edges), or None."""
+    ys, xs = np.nonzero(seg == body)
+    if xs.size == 0:
+        return None
+    return (float(xs.min()), float(ys.min()), float(xs.max() + 1), float(ys.max() + 1))
+
+
 @dataclass(frozen=True, slots=True)
 class CameraPose:
     """The camera's optical centre and axes in the world frame."""

@@ -12,7 +12,7 @@ import pytest
 
 from shared_schemas.config import CameraConfig
 from sim_server.airframe import load_airframe
-from sim_server.camera import SKY_RGB, PinholeCamera
+from sim_server.camera import SKY_RGB, PinholeCamera, pixel_box
 from sim_server.quadrotor import Quadrotor, RigidState, hull_points
 from sim_server.world import Building, World, egl_available
 
@@ -69,9 +69,8 @@ def test_projection_matches_rendered_pixels_within_2px(world: World, seed: int) 
     assert box is not None
     _, mask = camera.render(world.client, pose, segmentation=True)
     assert mask is not None
-    ys, xs = np.nonzero(mask == intruder.body)
-    assert len(xs) > 0
-    rendered = (xs.min(), ys.min(), xs.max() + 1, ys.max() + 1)
+    rendered = pixel_box(mask, intruder.body)
+    assert rendered is not None
     assert np.max(np.abs(np.array(box) - np.array(rendered))) <= 2.0, (box, rendered)
 
 
@@ -120,8 +119,9 @@ def _mean_edge_error(
         box = camera.project_hull(pose, corners, state)
         _, mask = camera.render(world.client, pose, segmentation=True)
         assert box is not None and mask is not None
-        ys, xs = np.nonzero(mask == cube)
-        errors.append(np.array([xs.min(), ys.min(), xs.max() + 1, ys.max() + 1]) - np.array(box))
+        rendered = pixel_box(mask, cube)
+        assert rendered is not None
+        errors.append(np.array(rendered) - np.array(box))
     return np.asarray(np.mean(errors, axis=0))
 
 

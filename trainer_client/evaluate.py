@@ -54,8 +54,8 @@ FRAME_SCENARIO = ScenarioName.ZIGZAG.value  # paper Fig. 6 shows a zig-zag episo
 
 DETECTOR_CAMERA = {"width": 320, "height": 240}
 """The frame size of detector-mode evaluation (field of view and tilt stay the env's):
-the shipped detector's training scale; the paper's 640x480 costs 4x the rendering and
-detection, and at 160x120 a drone 10 m off is about 5 x 1 px."""
+the paper's 640x480 costs 4x the rendering and detection (about 10 steps/s here), and
+at 160x120 a drone 10 m off is about 5 x 1 px; the detector is trained on all three."""
 
 
 class EvalError(Exception):
