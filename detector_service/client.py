@@ -1,6 +1,6 @@
 """A lean HTTP client of the detector service, for the sim's ``detector`` mode and benches.
 
-Like ``trainer_client.sim_client``: ``http.client`` over one kept-alive connection
+Like ``trainer_client.sim_client``: one kept-alive HTTP/1.1 connection
 (``shared_schemas.transport``; ``requests`` would add about a millisecond a call,
 half the detector's budget),
 bodies parsed by the ``shared_schemas`` models. Frames go as raw RGB straight from

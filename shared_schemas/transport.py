@@ -1,8 +1,9 @@
-"""One kept-alive ``http.client`` connection to one service, with the project's retry rules.
+"""One kept-alive HTTP/1.1 connection to one service, with the project's retry rules.
 
 Both lean clients (``trainer_client.sim_client``, ``detector_service.client``) send
-through this: ``requests`` costs about a millisecond a call on these machines, which
-would dominate a 0.3 ms env step or a 2 ms detection.
+through this, over ``shared_schemas.http1``: ``requests`` costs about a millisecond a
+call on these machines and ``http.client`` ~0.2 ms, against a 0.5 ms env step or a
+2 ms detection.
 
 The rules, in the order a failure is met:
 
@@ -21,17 +22,20 @@ after a fork the child opens its own connection.
 
 from __future__ import annotations
 
-import http.client
 import os
 import socket
+import ssl
 import threading
 import time
 import urllib.parse
 
 from pydantic import BaseModel, Field
 
-# The kept-alive socket was closed by the server while idle: reopen and send again.
-RECONNECT_ERRORS = (http.client.RemoteDisconnected, ConnectionResetError, BrokenPipeError)
+from shared_schemas.http1 import Http1Connection
+
+# The kept-alive socket was closed by the server while idle: reopen and send again
+# (``http1.ConnectionClosed`` is a ``ConnectionResetError``).
+RECONNECT_ERRORS = (ConnectionResetError, BrokenPipeError)
 # Nothing was sent: safe to retry any request after a pause.
 NOT_SENT_ERRORS = (ConnectionRefusedError, socket.gaierror)
 
@@ -74,16 +78,17 @@ class KeepAliveTransport:
         self.timeout_s = timeout_s
         self.retry = retry or RetryPolicy()
         self.idempotent = idempotent
-        self._conn: http.client.HTTPConnection | None = None
+        self._conn: Http1Connection | None = None
         self._pid = os.getpid()
         self._lock = threading.Lock()
 
-    def connection(self) -> http.client.HTTPConnection:
+    def connection(self) -> Http1Connection:
         if self._pid != os.getpid():  # forked: the parent's socket is not ours to use
             self._conn, self._pid = None, os.getpid()
         if self._conn is None:
-            kind = http.client.HTTPSConnection if self.https else http.client.HTTPConnection
-            self._conn = kind(self.host, self.port, timeout=self.timeout_s)
+            # The system's trust store, or SSL_CERT_FILE / SSL_CERT_DIR where they are set.
+            tls = ssl.create_default_context() if self.https else None
+            self._conn = Http1Connection(self.host, self.port, self.timeout_s, tls)
         return self._conn
 
     def close(self) -> None:
@@ -104,9 +109,7 @@ class KeepAliveTransport:
             while True:
                 conn = self.connection()
                 try:
-                    conn.request(method, self.prefix + path, body=body, headers=headers)
-                    response = conn.getresponse()
-                    data = response.read()
+                    response = conn.request(method, self.prefix + path, body, headers)
                 except RECONNECT_ERRORS as exc:
                     self.close()
                     if not reopened:  # a kept-alive socket the server closed while idle
@@ -122,9 +125,9 @@ class KeepAliveTransport:
                         raise TransportError(f"{type(exc).__name__}: {exc}") from exc
                     time.sleep(pauses.pop(0))
                     continue
-                except (OSError, http.client.HTTPException) as exc:  # timeouts included
+                except OSError as exc:  # timeouts and unparsable answers included
                     self.close()
                     raise TransportError(f"{type(exc).__name__}: {exc}") from exc
                 if response.will_close:
                     self.close()
-                return response.status, response.getheader("Content-Type", ""), data
+                return response.status, response.header("Content-Type"), response.body

@@ -103,10 +103,8 @@ def _post(
     client: SimClient, path: str, body: bytes, headers: dict[str, str]
 ) -> tuple[int, dict[str, str]]:
     conn = client._connection()
-    conn.request("POST", path, body=body, headers={"Content-Type": "application/json", **headers})
-    response = conn.getresponse()
-    response.read()
-    return response.status, {k.lower(): v for k, v in response.getheaders()}
+    response = conn.request("POST", path, body, {"Content-Type": "application/json", **headers})
+    return response.status, response.headers
 
 
 @pytest.mark.parametrize("service", ["sim", "detector"])

@@ -1,8 +1,9 @@
 """A lean HTTP client of the sim server, built on the shared wire models.
 
-``http.client`` over one keep-alive connection (``shared_schemas.transport``, with
-``RetryPolicy``, shared with the detector's client): the ``requests`` stack costs
-about 1.2 ms a call on these machines, which would dominate a 0.3 ms env step.
+One kept-alive HTTP/1.1 connection (``shared_schemas.transport`` over
+``shared_schemas.http1``, with ``RetryPolicy``, shared with the detector's client):
+the ``requests`` stack costs about 1 ms a call on these machines and ``http.client``
+~0.2 ms, against a 0.5 ms env step.
 Bodies are built and parsed by the ``shared_schemas`` models (pydantic's Rust
 JSON), so the client and the server cannot disagree about the format.
 
@@ -26,7 +27,6 @@ verified against the system's CAs, or ``SSL_CERT_FILE`` for a private CA.
 
 from __future__ import annotations
 
-import http.client
 import urllib.parse
 from typing import Literal, TypeVar
 
@@ -35,6 +35,7 @@ from pydantic import BaseModel, ValidationError
 from shared_schemas.auth import auth_headers, resolve_token
 from shared_schemas.config import EnvConfig, ScenarioName, Waypoint
 from shared_schemas.encoding import JSON, MSGPACK, pack, validate
+from shared_schemas.http1 import Http1Connection
 from shared_schemas.sim import (
     BatchStepItem,
     BatchStepRequest,
@@ -96,7 +97,7 @@ class SimClient:
         if encoding == "msgpack":
             self._auth = {**self._auth, "Accept": MSGPACK}
 
-    def _connection(self) -> http.client.HTTPConnection:
+    def _connection(self) -> Http1Connection:
         return self.transport.connection()
 
     def request(
