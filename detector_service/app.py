@@ -35,8 +35,7 @@ from shared_schemas.openapi import DETECTOR_ROUTES, build_openapi
 from shared_schemas.request_ids import (
     REQUEST_ID,
     REQUEST_ID_PATTERN,
-    install_request_ids,
-    install_request_timing,
+    install_request_context,
 )
 from shared_schemas.responses import (
     JSON,
@@ -75,8 +74,7 @@ def create_app(
     # ---- cross-cutting ----------------------------------------------------------------
 
     access_log = logging.getLogger(f"{log.name}.access") if settings.access_log else None
-    install_request_timing(app, metrics.observe, access_log)
-    install_request_ids(app)
+    install_request_context(app, metrics.observe, access_log)
     install_bearer_auth(app, settings.token_value, public=(HEALTH_PATH,))
 
     @app.errorhandler(ServiceError)

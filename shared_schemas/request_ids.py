@@ -41,51 +41,39 @@ def request_id_header() -> dict[str, str]:
     return {REQUEST_ID: rid} if rid else {}
 
 
-def install_request_ids(app: Flask) -> None:
-    """Give every request of ``app`` an id; register it before every hook but the clock."""
-
-    @app.before_request
-    def _assign() -> None:
-        given = request.headers.get(REQUEST_ID, "")
-        g.request_id = given if REQUEST_ID_PATTERN.fullmatch(given) else new_request_id()
-        g.request_id_token = current_request_id.set(g.request_id)
-
-    @app.after_request
-    def _echo(response: Response) -> Response:
-        response.headers[REQUEST_ID] = g.get("request_id", "")
-        return response
-
-    @app.teardown_request
-    def _forget(exc: BaseException | None) -> None:
-        token = g.pop("request_id_token", None)
-        if token is not None:
-            current_request_id.reset(token)
-
-
-def install_request_timing(
+def install_request_context(
     app: Flask,
     observe: Callable[[str, int, float], None],
     access_log: logging.Logger | None = None,
 ) -> None:
-    """Time every request of ``app`` once and hand the result to what wants it.
+    """Give every request of ``app`` an id and one clock, and report each answer.
 
-    ``observe(route rule, status, seconds)`` gets every answer (the service's
-    metrics). With ``access_log``, each answer is also one line there: client,
-    request line, status, bytes, time. That line is written by the app rather than
-    the HTTP server, so it carries the id the app assigned (the ``rid=`` of every
-    line, as the log format puts it) and looks the same whichever server runs the
-    app. Register this first, so the clock starts before any other hook.
+    The id is echoed in ``X-Request-ID`` and set in ``current_request_id`` for the
+    request's log lines and outgoing calls. ``observe(route rule, status, seconds)``
+    gets every answer (the service's metrics). With ``access_log``, each answer is
+    also one line there: client, request line, status, bytes, time. That line is
+    written by the app rather than the HTTP server, so it carries the id the app
+    assigned (the ``rid=`` of every line, as the log format puts it) and looks the
+    same whichever server runs the app.
+
+    One hook of each kind, registered before any other so the clock starts first,
+    and reading the WSGI environ directly: a training step is one small request,
+    and every hook and request-proxy lookup is paid on each of them.
     """
 
     @app.before_request
-    def _start_clock() -> None:
+    def _begin() -> None:
         g.started = time.perf_counter()
+        given = request.environ.get("HTTP_X_REQUEST_ID", "")
+        g.request_id = given if REQUEST_ID_PATTERN.fullmatch(given) else new_request_id()
+        g.request_id_token = current_request_id.set(g.request_id)
 
     @app.after_request
     def _finish(response: Response) -> Response:
         seconds = time.perf_counter() - g.get("started", 0.0)
-        rule = request.url_rule.rule if request.url_rule is not None else "unmatched"
-        observe(rule, response.status_code, seconds)
+        response.headers[REQUEST_ID] = g.get("request_id", "")
+        rule = request.url_rule
+        observe(rule.rule if rule is not None else "unmatched", response.status_code, seconds)
         if access_log is not None:
             size = response.calculate_content_length()
             access_log.info(
@@ -98,6 +86,12 @@ def install_request_timing(
                 1000.0 * seconds,
             )
         return response
+
+    @app.teardown_request
+    def _forget(exc: BaseException | None) -> None:
+        token = g.pop("request_id_token", None)
+        if token is not None:
+            current_request_id.reset(token)
 
 
 class RequestIdFilter(logging.Filter):

@@ -12,7 +12,7 @@ Each worker process builds its own app from ``factory`` after it starts, so the
 threads an app starts (the sim's env reaper, MAVLink vehicles) live in the process
 that serves it. On SIGTERM or SIGINT granian stops accepting, lets the requests in
 flight finish for up to ``graceful_timeout_s``, then kills what is left and exits.
-The access log is the app's own (``request_ids.install_request_timing``), so its lines
+The access log is the app's own (``request_ids.install_request_context``), so its lines
 carry the request id the app assigned.
 """
 

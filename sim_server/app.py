@@ -19,7 +19,7 @@ from shared_schemas.auth import HEALTH_PATH, install_bearer_auth
 from shared_schemas.config import DetectorLink, EnvConfig, ScenarioName
 from shared_schemas.encoding import MSGPACK, MSGPACK_TYPES
 from shared_schemas.openapi import SIM_ROUTES, build_openapi
-from shared_schemas.request_ids import install_request_ids, install_request_timing
+from shared_schemas.request_ids import install_request_context
 from shared_schemas.responses import (
     JSON,
     error_response,
@@ -154,8 +154,7 @@ def create_app(settings: SimServerSettings | None = None) -> Flask:
     # ---- cross-cutting ----------------------------------------------------------------
 
     access_log = logging.getLogger(f"{log.name}.access") if settings.access_log else None
-    install_request_timing(app, metrics.observe, access_log)
-    install_request_ids(app)
+    install_request_context(app, metrics.observe, access_log)
     install_bearer_auth(app, settings.token_value, public=(HEALTH_PATH, VIEW_PATH))
 
     @app.errorhandler(SimError)
