@@ -25,7 +25,7 @@ import sys
 import time
 from collections.abc import Iterator, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import cv2
 import numpy as np
@@ -47,11 +47,19 @@ from detector_service.model import (
 )
 
 Box = tuple[float, float, float, float]
+RegressArea = Literal["centre", "neighbourhood"]
 DISTANCE_BUCKETS: tuple[tuple[str, float, float], ...] = (
     ("0-10m", 0.0, 10.0),
     ("10-20m", 10.0, 20.0),
     ("20m+", 20.0, math.inf),
 )
+SIZE_BUCKETS: tuple[tuple[str, float, float], ...] = (
+    ("<4px", 0.0, 4.0),
+    ("4-8px", 4.0, 8.0),
+    ("8-16px", 8.0, 16.0),
+    ("16px+", 16.0, math.inf),
+)
+"""The true box's longer side: at a few pixels one pixel of error is most of the IoU."""
 IOU_HIT = 0.5
 """SPEC §2: a frame counts as detected when the best box overlaps the truth this much."""
 
@@ -83,6 +91,14 @@ class TrainDetectorConfig(BaseModel):
         description="weight of a GIoU loss on the box decoded at each centre: the size "
         "and offset L1s do not see that a 1 px error halves the IoU of a 3 px box",
     )
+    regress_area: RegressArea = Field(
+        "centre",
+        description="cells that learn the box: the centre only, or its neighbourhood too "
+        "(see make_targets)",
+    )
+    min_radius: int = Field(
+        0, ge=0, description="least Gaussian radius of the heatmap target, in cells"
+    )
     init: Path | None = Field(None, description="start from these weights (fine-tuning)")
     flip_prob: float = Field(0.5, ge=0.0, le=1.0)
     crop: tuple[int, int] | None = Field(
@@ -113,32 +129,55 @@ def gaussian_radius(width: float, height: float, min_overlap: float = 0.7) -> fl
 
 
 def make_targets(
-    boxes: Sequence[Box], width: int, height: int, stride: int = 4
+    boxes: Sequence[Box],
+    width: int,
+    height: int,
+    stride: int = 4,
+    regress_area: RegressArea = "centre",
+    min_radius: int = 0,
 ) -> dict[str, torch.Tensor]:
-    """Heatmap ``(1,h,w)``, log-size and offset ``(2,h,w)`` and centre mask ``(1,h,w)``."""
+    """Heatmap ``(1,h,w)``, log-size and offset ``(2,h,w)`` and regression weights ``(1,h,w)``.
+
+    ``regress_area="centre"`` trains the box only at each centre cell (CenterNet).
+    ``"neighbourhood"`` also trains it at the cells around the centre (the Gaussian's
+    cells and at least the 3x3 block), weighted by the Gaussian, with each cell's
+    offset measured from that cell: a peak one cell off, common for a drone a few
+    pixels wide whose centre sits near a cell edge, then still decodes the right box.
+    ``min_radius`` (cells) keeps the Gaussian from shrinking to one cell for tiny boxes,
+    so a neighbour of the centre is not punished as a full negative.
+    """
     h, w = -(-height // stride), -(-width // stride)
     heat = np.zeros((h, w), dtype=np.float32)
     size = np.zeros((2, h, w), dtype=np.float32)
     offset = np.zeros((2, h, w), dtype=np.float32)
-    mask = np.zeros((h, w), dtype=np.float32)
+    weight = np.zeros((h, w), dtype=np.float32)
     ys, xs = np.mgrid[0:h, 0:w]
     for x0, y0, x1, y1 in boxes:
         bw, bh = max(x1 - x0, 1.0), max(y1 - y0, 1.0)
         cx, cy = (x0 + x1) / 2.0 / stride, (y0 + y1) / 2.0 / stride
         ix, iy = min(max(int(cx), 0), w - 1), min(max(int(cy), 0), h - 1)
-        radius = max(0, int(gaussian_radius(bw / stride, bh / stride)))
+        radius = max(min_radius, int(gaussian_radius(bw / stride, bh / stride)))
         sigma = (2 * radius + 1) / 6.0
-        g = np.exp(-((xs - ix) ** 2 + (ys - iy) ** 2) / (2 * sigma**2)).astype(np.float32)
+        d2 = (xs - ix) ** 2 + (ys - iy) ** 2
+        g = np.exp(-d2 / (2 * sigma**2)).astype(np.float32)
         np.maximum(heat, g, out=heat)
         heat[iy, ix] = 1.0
-        size[:, iy, ix] = (math.log(bw), math.log(bh))
-        offset[:, iy, ix] = (cx - ix, cy - iy)
-        mask[iy, ix] = 1.0
+        if regress_area == "centre":
+            cells = np.zeros((h, w), dtype=np.float32)
+            cells[iy, ix] = 1.0
+        else:
+            near = np.exp(-d2 / 2.0).astype(np.float32) * (d2 <= 2)  # the 3x3 block
+            cells = np.maximum(g * (d2 <= radius**2), near)
+            cells[iy, ix] = 1.0
+        mine = cells > weight  # where boxes overlap, the nearer centre's box wins
+        size[0][mine], size[1][mine] = math.log(bw), math.log(bh)
+        offset[0][mine], offset[1][mine] = (cx - xs)[mine], (cy - ys)[mine]
+        weight[mine] = cells[mine]
     return {
         "heatmap": torch.from_numpy(heat[None]),
         "size": torch.from_numpy(size),
         "offset": torch.from_numpy(offset),
-        "mask": torch.from_numpy(mask[None]),
+        "mask": torch.from_numpy(weight[None]),
     }
 
 
@@ -153,13 +192,14 @@ def _centre_boxes(values: torch.Tensor, stride: int) -> torch.Tensor:
 def giou_loss(
     outputs: torch.Tensor, targets: dict[str, torch.Tensor], stride: int = 4
 ) -> torch.Tensor:
-    """Mean 1 - GIoU of the predicted and true boxes at the centre cells."""
-    centres = targets["mask"][:, 0] > 0
-    if not bool(centres.any()):
+    """Mean 1 - GIoU of the predicted and true boxes at the trained cells, weighted."""
+    weights = targets["mask"][:, 0]
+    cells = weights > 0
+    if not bool(cells.any()):
         return outputs.sum() * 0.0
-    pred = _centre_boxes(outputs[:, 1:5].permute(0, 2, 3, 1)[centres], stride)
+    pred = _centre_boxes(outputs[:, 1:5].permute(0, 2, 3, 1)[cells], stride)
     truth = torch.cat([targets["size"], targets["offset"]], dim=1).permute(0, 2, 3, 1)
-    true = _centre_boxes(truth[centres], stride)
+    true = _centre_boxes(truth[cells], stride)
     lo, hi = torch.maximum(pred[:, :2], true[:, :2]), torch.minimum(pred[:, 2:], true[:, 2:])
     inter = (hi - lo).clamp(min=0).prod(dim=1)
     area_p = (pred[:, 2:] - pred[:, :2]).prod(dim=1)
@@ -169,7 +209,8 @@ def giou_loss(
         dim=1
     )
     giou = inter / union.clamp(min=1e-6) - (hull - union) / hull.clamp(min=1e-6)
-    return (1.0 - giou).mean()
+    w = weights[cells]
+    return ((1.0 - giou) * w).sum() / w.sum()
 
 
 def detection_loss(
@@ -180,8 +221,8 @@ def detection_loss(
     iou_weight: float = 0.0,
     stride: int = 4,
 ) -> dict[str, torch.Tensor]:
-    """Penalty-reduced focal loss (alpha 2, beta 4) + L1 at centres, per positive,
-    plus ``iou_weight`` x GIoU at centres."""
+    """Penalty-reduced focal loss (alpha 2, beta 4) + L1 at the trained cells (weighted
+    by ``mask``), per positive, plus ``iou_weight`` x GIoU at the same cells."""
     pred = torch.sigmoid(outputs[:, 0:1]).clamp(1e-4, 1 - 1e-4)
     gt = targets["heatmap"]
     pos = gt.eq(1.0).float()
@@ -236,6 +277,8 @@ class YoloDataset(Dataset[dict[str, torch.Tensor]]):
         brightness: tuple[float, float] = (0.7, 1.3),
         seed: int = 0,
         crop: tuple[int, int] | None = None,
+        regress_area: RegressArea = "centre",
+        min_radius: int = 0,
     ) -> None:
         self.root = Path(root)
         self.split = split
@@ -245,6 +288,8 @@ class YoloDataset(Dataset[dict[str, torch.Tensor]]):
         self.flip_prob = flip_prob
         self.brightness = brightness
         self.crop = crop if augment else None
+        self.regress_area: RegressArea = regress_area
+        self.min_radius = min_radius
         self.rng = np.random.default_rng(seed)
 
     def __len__(self) -> int:
@@ -282,7 +327,10 @@ class YoloDataset(Dataset[dict[str, torch.Tensor]]):
             gain = float(self.rng.uniform(*self.brightness))
             img = np.clip(img.astype(np.float32) * gain, 0, 255).astype(np.uint8)
         image = torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1)
-        return {"image": image, **make_targets(boxes, width, height, self.stride)}
+        return {
+            "image": image,
+            **make_targets(boxes, width, height, self.stride, self.regress_area, self.min_radius),
+        }
 
     def _random_crop(
         self, img: np.ndarray, boxes: list[Box], crop_w: int, crop_h: int
@@ -354,6 +402,8 @@ def train(config: TrainDetectorConfig) -> dict[str, Any]:
         brightness=config.brightness,
         seed=config.seed,
         crop=config.crop,
+        regress_area=config.regress_area,
+        min_radius=config.min_radius,
     )
     if len(dataset) == 0:
         raise DatasetError(f"{config.data}: the train split is empty")
@@ -507,11 +557,11 @@ class _Tally:
         }
 
 
-def _bucket(distance: float | None) -> str | None:
-    if distance is None:
+def _bucket(value: float | None, buckets: tuple[tuple[str, float, float], ...]) -> str | None:
+    if value is None:
         return None
-    for name, lo, hi in DISTANCE_BUCKETS:
-        if lo <= distance < hi:
+    for name, lo, hi in buckets:
+        if lo <= value < hi:
             return name
     return None
 
@@ -531,7 +581,8 @@ def evaluate(
       the most confident box (0 when none) and the share with IoU >= 0.5 (SPEC §2);
     * ``edge_jitter``: over detected frames, the RMS error of the best box's edges as
       a fraction of the true box's size (what ``OracleNoise.edge_jitter`` mimics);
-    * ``by_distance`` (0-10, 10-20, 20+ m) and ``by_condition`` (fog / clear,
+    * ``by_box_size`` (the true box's longer side: under 4, 4-8, 8-16, 16+ px),
+      ``by_distance`` (0-10, 10-20, 20+ m) and ``by_condition`` (fog / clear,
       night / day) and ``by_resolution`` (WxH), each with the same keys;
       ``negative_false_alarm_rate`` is the share of empty frames with any box;
     * ``vs_hull``: the same scores against the oracle's hull boxes (``hull_box_px`` in
@@ -545,6 +596,7 @@ def evaluate(
     detector = Detector(load_weights(weights))
     overall = _Tally()
     by_distance = {name: _Tally() for name, _, _ in DISTANCE_BUCKETS}
+    by_box_size = {name: _Tally() for name, _, _ in SIZE_BUCKETS}
     by_condition = {name: _Tally() for name in ("fog", "clear", "night", "day")}
     by_resolution: dict[str, _Tally] = {}
     hull_overall = _Tally()
@@ -555,9 +607,14 @@ def evaluate(
         truths = data.boxes(i)
         dets = detector.detect(data.image(i), threshold)
         overall.add(truths, dets)
-        bucket = _bucket(record.get("distance_m")) if truths else None
+        bucket = _bucket(record.get("distance_m"), DISTANCE_BUCKETS) if truths else None
         if bucket is not None:
             by_distance[bucket].add(truths, dets)
+        if truths:
+            longest = max(max(t[2] - t[0], t[3] - t[1]) for t in truths)
+            size_bucket = _bucket(longest, SIZE_BUCKETS)
+            assert size_bucket is not None  # the buckets cover 0..inf
+            by_box_size[size_bucket].add(truths, dets)
         by_condition["fog" if record.get("fog") else "clear"].add(truths, dets)
         by_condition["night" if record.get("night") else "day"].add(truths, dets)
         size = f"{record['width']}x{record['height']}"
@@ -577,6 +634,7 @@ def evaluate(
         "negative_frames": negatives,
         "negative_false_alarm_rate": _ratio(false_alarms, negatives),
         "by_distance": {k: v.result() for k, v in by_distance.items()},
+        "by_box_size": {k: v.result() for k, v in by_box_size.items()},
         "by_condition": {k: v.result() for k, v in by_condition.items()},
         "by_resolution": {k: v.result() for k, v in sorted(by_resolution.items())},
         "vs_hull": {
@@ -603,6 +661,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-minutes", type=float, default=d.max_minutes)
     parser.add_argument("--max-steps", type=int, default=None)
     parser.add_argument("--iou-weight", type=float, default=d.iou_weight, help="GIoU loss")
+    parser.add_argument(
+        "--regress-area", choices=["centre", "neighbourhood"], default=d.regress_area
+    )
+    parser.add_argument("--min-radius", type=int, default=d.min_radius, help="heatmap, cells")
     parser.add_argument("--init", type=Path, default=None, help="fine-tune these weights")
     parser.add_argument("--eval-split", default="test", help="split evaluated after training")
 
@@ -619,6 +681,8 @@ def run(args: argparse.Namespace) -> int:
         max_minutes=args.max_minutes,
         max_steps=args.max_steps,
         iou_weight=args.iou_weight,
+        regress_area=args.regress_area,
+        min_radius=args.min_radius,
         init=args.init,
     )
     summary = train(config)

@@ -113,6 +113,26 @@ def test_targets_peak_size_offset() -> None:
     assert float(empty["heatmap"].sum()) == 0.0
 
 
+def test_neighbourhood_targets_decode_the_same_box_from_every_trained_cell() -> None:
+    box = (41.0, 21.0, 46.0, 23.0)  # 5x2 px: a far drone, one cell of Gaussian alone
+    stride = 4
+    centre = make_targets([box], width=160, height=120, stride=stride)
+    assert int((centre["mask"] > 0).sum()) == 1
+    assert int((centre["heatmap"] > 1e-3).sum()) == 1  # radius 0: neighbours are negatives
+    t = make_targets([box], 160, 120, stride, regress_area="neighbourhood", min_radius=1)
+    weights = t["mask"][0]
+    cells = torch.nonzero(weights > 0).tolist()
+    assert len(cells) == 9  # the 3x3 block around cell (10, 5)
+    assert float(weights[5, 10]) == 1.0 and float(weights[5, 11]) < 1.0
+    for iy, ix in cells:
+        cx = (ix + float(t["offset"][0, iy, ix])) * stride
+        cy = (iy + float(t["offset"][1, iy, ix])) * stride
+        w, h = (math.exp(float(v)) for v in t["size"][:, iy, ix])
+        assert (cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2) == pytest.approx(box)
+    heat = t["heatmap"][0]
+    assert 0.0 < float(heat[5, 11]) < 0.5  # min_radius: a soft neighbour, not a negative
+
+
 def test_dataset_flip_mirrors_boxes(tiny_dataset: Path) -> None:
     plain = YoloDataset(tiny_dataset, "train")
     flipped = YoloDataset(tiny_dataset, "train", augment=True, flip_prob=1.0, brightness=(1, 1))
@@ -170,6 +190,8 @@ def test_tiny_training_and_evaluation(tiny_dataset: Path, tmp_path: Path) -> Non
     assert set(report["by_distance"]) == {"0-10m", "10-20m", "20m+"}
     assert set(report["by_condition"]) == {"fog", "clear", "night", "day"}
     assert sum(v["frames"] for v in report["by_distance"].values()) == 4
+    assert set(report["by_box_size"]) == {"<4px", "4-8px", "8-16px", "16px+"}
+    assert sum(v["visible_frames"] for v in report["by_box_size"].values()) == 4
 
 
 def test_oracle_noise_from_an_evaluation_by_hand() -> None:
