@@ -3,9 +3,13 @@
 Prints one JSON object (each HTTP figure in JSON and in MessagePack bodies). The env
 is the default (oracle observations, 640x480 camera intrinsics, dt 0.1 s, physics
 240 Hz); actions are seeded random.
-Ratios are the figures to compare across machines: this machine is noisy.
+Ratios are the figures to compare across machines: this machine is noisy, and its
+speed drifts by ±20 % within minutes, so the measurements run in ``--rounds``
+alternating rounds (in process, then over HTTP, then again) and every figure is the
+median of its rounds; measuring in process once and then over HTTP for a minute
+read a batched ratio anywhere from 0.63 to 0.82 on the same hour's machine.
 
-    python bench/sim_throughput.py [--steps N] [--batch 16]
+    python bench/sim_throughput.py [--steps N] [--batch 16] [--rounds 3]
 """
 
 from __future__ import annotations
@@ -14,7 +18,9 @@ import argparse
 import json
 import os
 import platform
+import statistics
 import time
+from collections.abc import Callable
 from typing import Literal
 
 import numpy as np
@@ -119,17 +125,26 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--steps", type=int, default=3000)
     parser.add_argument("--batch", type=int, default=16)
+    parser.add_argument("--rounds", type=int, default=3)
     args = parser.parse_args()
-    inproc = in_process(args.steps)
-    inproc_many = in_process(args.steps, args.batch)
+    batches = max(1, args.steps // args.batch)
+    samples: dict[str, list[float]] = {}
     with LocalSimServer() as url:
         http_single(url, 200)  # warm-up
-        single = http_single(url, args.steps)
-        plain = http_single_requests(url, args.steps // 2)
-        batched = http_batched(url, max(1, args.steps // args.batch), args.batch)
-        single_mp = http_single(url, args.steps, "msgpack")
-        batched_mp = http_batched(url, max(1, args.steps // args.batch), args.batch, "msgpack")
-    overhead_ms = (1.0 / single - 1.0 / inproc) * 1e3
+        runs: dict[str, Callable[[], float]] = {
+            "inproc": lambda: in_process(args.steps),
+            "inproc_many": lambda: in_process(args.steps, args.batch),
+            "single": lambda: http_single(url, args.steps),
+            "plain": lambda: http_single_requests(url, args.steps // 2),
+            "batched": lambda: http_batched(url, batches, args.batch),
+            "single_mp": lambda: http_single(url, args.steps, "msgpack"),
+            "batched_mp": lambda: http_batched(url, batches, args.batch, "msgpack"),
+        }
+        for _ in range(args.rounds):
+            for name, run in runs.items():
+                samples.setdefault(name, []).append(run())
+    m = {name: statistics.median(values) for name, values in samples.items()}
+    inproc, single, single_mp = m["inproc"], m["single"], m["single_mp"]
     print(
         json.dumps(
             {
@@ -139,23 +154,34 @@ def main() -> None:
                     "python": platform.python_version(),
                 },
                 "steps": args.steps,
+                "rounds": args.rounds,
                 "in_process_steps_per_s": round(inproc, 1),
-                "in_process_many_envs_steps_per_s": round(inproc_many, 1),
+                "in_process_many_envs_steps_per_s": round(m["inproc_many"], 1),
                 "http_single_steps_per_s": round(single, 1),
-                "http_single_requests_client_steps_per_s": round(plain, 1),
-                "http_batched_steps_per_s": round(batched, 1),
+                "http_single_requests_client_steps_per_s": round(m["plain"], 1),
+                "http_batched_steps_per_s": round(m["batched"], 1),
                 "batch_size": args.batch,
-                "ratio_batched_to_in_process": round(batched / inproc, 3),
-                "ratio_batched_to_in_process_many_envs": round(batched / inproc_many, 3),
+                "ratio_batched_to_in_process": round(m["batched"] / inproc, 3),
+                "ratio_batched_to_in_process_many_envs": round(m["batched"] / m["inproc_many"], 3),
                 "ratio_single_to_in_process": round(single / inproc, 3),
-                "single_step_http_overhead_ms": round(overhead_ms, 3),
-                "requests_client_extra_ms": round((1.0 / plain - 1.0 / single) * 1e3, 3),
+                "single_step_http_overhead_ms": round((1.0 / single - 1.0 / inproc) * 1e3, 3),
+                "requests_client_extra_ms": round((1.0 / m["plain"] - 1.0 / single) * 1e3, 3),
                 "msgpack_http_single_steps_per_s": round(single_mp, 1),
-                "msgpack_http_batched_steps_per_s": round(batched_mp, 1),
-                "msgpack_ratio_batched_to_in_process": round(batched_mp / inproc, 3),
+                "msgpack_http_batched_steps_per_s": round(m["batched_mp"], 1),
+                "msgpack_ratio_batched_to_in_process": round(m["batched_mp"] / inproc, 3),
                 "msgpack_single_step_http_overhead_ms": round(
                     (1.0 / single_mp - 1.0 / inproc) * 1e3, 3
                 ),
+                "ratios_by_round": {
+                    "batched_to_in_process": [
+                        round(b / i, 3)
+                        for b, i in zip(samples["batched"], samples["inproc"], strict=True)
+                    ],
+                    "single_step_overhead_ms": [
+                        round((1.0 / h - 1.0 / i) * 1e3, 3)
+                        for h, i in zip(samples["single"], samples["inproc"], strict=True)
+                    ],
+                },
             },
             indent=2,
         )

@@ -30,7 +30,6 @@ from shared_schemas.responses import (
 from shared_schemas.sim import (
     BatchStepRequest,
     BatchStepResponse,
-    BatchStepResult,
     EnvCreated,
     EnvList,
     Health,
@@ -261,9 +260,7 @@ def create_app(settings: SimServerSettings | None = None) -> Flask:
                     raise EpisodeOver(f"env {env_id!r}: the episode is over, reset it first")
             try:
                 results = [
-                    BatchStepResult.model_construct(
-                        env_id=item.env_id, **dict(env.step_wire(item.action))
-                    )
+                    env.batch_step_wire(item.env_id, item.action)
                     for item, env in zip(body.items, envs, strict=True)
                 ]
             except DetectorUnavailable:

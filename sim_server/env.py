@@ -32,6 +32,7 @@ from shared_schemas.config import (
 from shared_schemas.sim import (
     ACTION_SIZE,
     OBSERVATION_SIZE,
+    BatchStepResult,
     Box,
     Observation,
     Pose,
@@ -531,16 +532,23 @@ class ChaseEnv(gym.Env[np.ndarray, np.ndarray]):
         )
 
     def step_wire(self, action: list[float]) -> StepResult:
+        return StepResult.model_construct(**self._step_fields(action))
+
+    def batch_step_wire(self, env_id: str, action: list[float]) -> BatchStepResult:
+        """``step_wire`` as one row of a batch answer (built once, not copied per env)."""
+        return BatchStepResult.model_construct(env_id=env_id, **self._step_fields(action))
+
+    def _step_fields(self, action: list[float]) -> dict[str, Any]:
         o = self.advance(action)
-        return StepResult.model_construct(
-            observation=wire_observation(o),
-            state=self._history.tolist(),
-            reward=o.terms.total,
-            reward_terms=o.terms,
-            terminated=o.terminated,
-            truncated=o.truncated,
-            info=self._wire_info(o),
-        )
+        return {
+            "observation": wire_observation(o),
+            "state": self._history.tolist(),
+            "reward": o.terms.total,
+            "reward_terms": o.terms,
+            "terminated": o.terminated,
+            "truncated": o.truncated,
+            "info": self._wire_info(o),
+        }
 
     def _normalised(self, box: PixelBox | None) -> Box | None:
         if box is None:
