@@ -4,18 +4,20 @@ The containers' ``HEALTHCHECK`` (and anything else that probes from inside the
 container): the port and bind address come from the same settings the service
 reads (``CHASER_SIM_PORT``, ``CHASER_DETECTOR_PORT``, ...), so a container moved to
 another port by its environment is still probed where it listens. ``/healthz``
-needs no token, so the probe never holds the secret. Standard library only, so a
-probe every few seconds costs a few milliseconds of CPU.
+needs no token, so the probe never holds the secret. It sends through the clients'
+own ``shared_schemas.http1`` connection, so a probe every few seconds costs a few
+milliseconds of CPU.
 """
 
 from __future__ import annotations
 
 import argparse
-import http.client
 import json
 import sys
 
 from pydantic import ValidationError
+
+from shared_schemas.http1 import Http1Connection
 
 ANY_ADDRESS = ("0.0.0.0", "::", "")
 
@@ -37,11 +39,10 @@ def target(service: str) -> tuple[str, int]:
 
 def probe(host: str, port: int, timeout_s: float) -> str | None:
     """``None`` when ``GET /healthz`` answers 200 with status ok, else what went wrong."""
-    conn = http.client.HTTPConnection(host, port, timeout=timeout_s)
+    conn = Http1Connection(host, port, timeout_s)
     try:
-        conn.request("GET", "/healthz")
-        response = conn.getresponse()
-        body = response.read()
+        response = conn.request("GET", "/healthz")
+        body = response.body
     except OSError as exc:
         return f"{host}:{port}: {type(exc).__name__}: {exc}"
     finally:
