@@ -5,9 +5,10 @@ is the default (oracle observations, 640x480 camera intrinsics, dt 0.1 s, physic
 240 Hz); actions are seeded random.
 Ratios are the figures to compare across machines: this machine is noisy, and its
 speed drifts by ±20 % within minutes, so the measurements run in ``--rounds``
-alternating rounds (in process, then over HTTP, then again) and every figure is the
-median of its rounds; measuring in process once and then over HTTP for a minute
-read a batched ratio anywhere from 0.63 to 0.82 on the same hour's machine.
+alternating rounds (in process, then over HTTP, then again): each ratio and overhead
+is the median of the rounds' own (paired) values, each steps/s figure the median of
+its rounds. Measuring in process once and then over HTTP for a minute read a batched
+ratio anywhere from 0.63 to 0.82 on the same hour's machine.
 
     python bench/sim_throughput.py [--steps N] [--batch 16] [--rounds 3]
 """
@@ -144,7 +145,27 @@ def main() -> None:
             for name, run in runs.items():
                 samples.setdefault(name, []).append(run())
     m = {name: statistics.median(values) for name, values in samples.items()}
-    inproc, single, single_mp = m["inproc"], m["single"], m["single_mp"]
+
+    def paired(fn: Callable[[float, float], float], of: str, against: str) -> list[float]:
+        """One value per round, from that round's two measurements (same machine state)."""
+        return [fn(a, b) for a, b in zip(samples[of], samples[against], strict=True)]
+
+    def ratio(a: float, b: float) -> float:
+        return a / b
+
+    def overhead_ms(http: float, inproc: float) -> float:
+        return (1.0 / http - 1.0 / inproc) * 1e3
+
+    per_round = {
+        "batched_to_in_process": paired(ratio, "batched", "inproc"),
+        "batched_to_in_process_many_envs": paired(ratio, "batched", "inproc_many"),
+        "single_to_in_process": paired(ratio, "single", "inproc"),
+        "single_step_overhead_ms": paired(overhead_ms, "single", "inproc"),
+        "requests_client_extra_ms": paired(overhead_ms, "plain", "single"),
+        "msgpack_batched_to_in_process": paired(ratio, "batched_mp", "inproc"),
+        "msgpack_single_step_overhead_ms": paired(overhead_ms, "single_mp", "inproc"),
+    }
+    med = {name: statistics.median(values) for name, values in per_round.items()}
     print(
         json.dumps(
             {
@@ -155,33 +176,31 @@ def main() -> None:
                 },
                 "steps": args.steps,
                 "rounds": args.rounds,
-                "in_process_steps_per_s": round(inproc, 1),
+                "note": "steps/s are medians over rounds; ratios and overheads are medians "
+                "of each round's own ratio (in process and HTTP measured minutes apart "
+                "would mix machine speeds)",
+                "in_process_steps_per_s": round(m["inproc"], 1),
                 "in_process_many_envs_steps_per_s": round(m["inproc_many"], 1),
-                "http_single_steps_per_s": round(single, 1),
+                "http_single_steps_per_s": round(m["single"], 1),
                 "http_single_requests_client_steps_per_s": round(m["plain"], 1),
                 "http_batched_steps_per_s": round(m["batched"], 1),
                 "batch_size": args.batch,
-                "ratio_batched_to_in_process": round(m["batched"] / inproc, 3),
-                "ratio_batched_to_in_process_many_envs": round(m["batched"] / m["inproc_many"], 3),
-                "ratio_single_to_in_process": round(single / inproc, 3),
-                "single_step_http_overhead_ms": round((1.0 / single - 1.0 / inproc) * 1e3, 3),
-                "requests_client_extra_ms": round((1.0 / m["plain"] - 1.0 / single) * 1e3, 3),
-                "msgpack_http_single_steps_per_s": round(single_mp, 1),
-                "msgpack_http_batched_steps_per_s": round(m["batched_mp"], 1),
-                "msgpack_ratio_batched_to_in_process": round(m["batched_mp"] / inproc, 3),
-                "msgpack_single_step_http_overhead_ms": round(
-                    (1.0 / single_mp - 1.0 / inproc) * 1e3, 3
+                "ratio_batched_to_in_process": round(med["batched_to_in_process"], 3),
+                "ratio_batched_to_in_process_many_envs": round(
+                    med["batched_to_in_process_many_envs"], 3
                 ),
-                "ratios_by_round": {
-                    "batched_to_in_process": [
-                        round(b / i, 3)
-                        for b, i in zip(samples["batched"], samples["inproc"], strict=True)
-                    ],
-                    "single_step_overhead_ms": [
-                        round((1.0 / h - 1.0 / i) * 1e3, 3)
-                        for h, i in zip(samples["single"], samples["inproc"], strict=True)
-                    ],
-                },
+                "ratio_single_to_in_process": round(med["single_to_in_process"], 3),
+                "single_step_http_overhead_ms": round(med["single_step_overhead_ms"], 3),
+                "requests_client_extra_ms": round(med["requests_client_extra_ms"], 3),
+                "msgpack_http_single_steps_per_s": round(m["single_mp"], 1),
+                "msgpack_http_batched_steps_per_s": round(m["batched_mp"], 1),
+                "msgpack_ratio_batched_to_in_process": round(
+                    med["msgpack_batched_to_in_process"], 3
+                ),
+                "msgpack_single_step_http_overhead_ms": round(
+                    med["msgpack_single_step_overhead_ms"], 3
+                ),
+                "by_round": {k: [round(v, 3) for v in vs] for k, vs in per_round.items()},
             },
             indent=2,
         )
