@@ -132,19 +132,23 @@ class Http1Connection:
         self._buffer += data
         return True
 
-    def _read_head(self, sock: socket.socket) -> bytes:
+    def _read_until(self, sock: socket.socket, delimiter: bytes, what: str) -> bytes:
+        """The buffered bytes up to ``delimiter`` (consumed, not returned), reading more."""
         while True:
-            end = self._buffer.find(b"\r\n\r\n")
+            end = self._buffer.find(delimiter)
             if end >= 0:
-                head = bytes(self._buffer[:end])
-                del self._buffer[: end + 4]
-                return head
+                data = bytes(self._buffer[:end])
+                del self._buffer[: end + len(delimiter)]
+                return data
             if len(self._buffer) > MAX_HEAD_BYTES:
-                raise ProtocolError(f"the answer's headers are over {MAX_HEAD_BYTES} bytes")
+                raise ProtocolError(f"{what} is over {MAX_HEAD_BYTES} bytes")
             if not self._fill(sock):
-                if not self._buffer:
-                    raise ConnectionClosed("the server closed the connection without answering")
-                raise ProtocolError("the connection closed in the middle of the headers")
+                raise ProtocolError(f"the connection closed in the middle of {what}")
+
+    def _read_head(self, sock: socket.socket) -> bytes:
+        if not self._buffer and not self._fill(sock):
+            raise ConnectionClosed("the server closed the connection without answering")
+        return self._read_until(sock, b"\r\n\r\n", "the answer's headers")
 
     def _read_exactly(self, sock: socket.socket, n: int) -> bytes:
         while len(self._buffer) < n:
@@ -156,28 +160,17 @@ class Http1Connection:
         del self._buffer[:n]
         return data
 
-    def _read_line(self, sock: socket.socket) -> bytes:
-        while True:
-            end = self._buffer.find(b"\r\n")
-            if end >= 0:
-                line = bytes(self._buffer[:end])
-                del self._buffer[: end + 2]
-                return line
-            if len(self._buffer) > MAX_HEAD_BYTES:
-                raise ProtocolError("a chunk-size line is too long")
-            if not self._fill(sock):
-                raise ProtocolError("the connection closed in the middle of a chunked body")
-
     def _read_chunked(self, sock: socket.socket) -> bytes:
         parts: list[bytes] = []
         while True:
-            size_text = self._read_line(sock).split(b";", 1)[0].strip()
+            size_text = self._read_until(sock, b"\r\n", "a chunk-size line")
+            size_text = size_text.split(b";", 1)[0].strip()
             try:
                 size = int(size_text, 16)
             except ValueError as exc:
                 raise ProtocolError(f"bad chunk size {size_text!r}") from exc
             if size == 0:
-                while self._read_line(sock):  # trailers, up to the empty line
+                while self._read_until(sock, b"\r\n", "the trailers"):  # to the empty line
                     pass
                 return b"".join(parts)
             parts.append(self._read_exactly(sock, size))
