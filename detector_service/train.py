@@ -99,6 +99,12 @@ class TrainDetectorConfig(BaseModel):
     min_radius: int = Field(
         0, ge=0, description="least Gaussian radius of the heatmap target, in cells"
     )
+    negative_weight: float = Field(
+        1.0,
+        gt=0.0,
+        description="weight of the focal loss's background term: above 1 it cools the "
+        "empty frames' heatmaps, which neighbourhood targets warm",
+    )
     init: Path | None = Field(None, description="start from these weights (fine-tuning)")
     flip_prob: float = Field(0.5, ge=0.0, le=1.0)
     crop: tuple[int, int] | None = Field(
@@ -220,9 +226,11 @@ def detection_loss(
     offset_weight: float = 1.0,
     iou_weight: float = 0.0,
     stride: int = 4,
+    negative_weight: float = 1.0,
 ) -> dict[str, torch.Tensor]:
-    """Penalty-reduced focal loss (alpha 2, beta 4) + L1 at the trained cells (weighted
-    by ``mask``), per positive, plus ``iou_weight`` x GIoU at the same cells."""
+    """Penalty-reduced focal loss (alpha 2, beta 4; its background term times
+    ``negative_weight``) + L1 at the trained cells (weighted by ``mask``), per positive,
+    plus ``iou_weight`` x GIoU at the same cells."""
     pred = torch.sigmoid(outputs[:, 0:1]).clamp(1e-4, 1 - 1e-4)
     gt = targets["heatmap"]
     pos = gt.eq(1.0).float()
@@ -230,7 +238,7 @@ def detection_loss(
     pos_loss = torch.log(pred) * (1 - pred) ** 2 * pos
     neg_loss = torch.log(1 - pred) * pred**2 * neg_weight * (1 - pos)
     n_pos = pos.sum().clamp(min=1.0)
-    heat = -(pos_loss.sum() + neg_loss.sum()) / n_pos
+    heat = -(pos_loss.sum() + negative_weight * neg_loss.sum()) / n_pos
     mask = targets["mask"]
     n_mask = mask.sum().clamp(min=1.0)
     size = (F.l1_loss(outputs[:, 1:3], targets["size"], reduction="none") * mask).sum() / n_mask
@@ -436,6 +444,7 @@ def train(config: TrainDetectorConfig) -> dict[str, Any]:
                 config.offset_weight,
                 config.iou_weight,
                 config.model.stride,
+                config.negative_weight,
             )
             optimiser.zero_grad(set_to_none=True)
             losses["loss"].backward()
@@ -665,6 +674,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--regress-area", choices=["centre", "neighbourhood"], default=d.regress_area
     )
     parser.add_argument("--min-radius", type=int, default=d.min_radius, help="heatmap, cells")
+    parser.add_argument(
+        "--negative-weight", type=float, default=d.negative_weight, help="focal background"
+    )
     parser.add_argument("--init", type=Path, default=None, help="fine-tune these weights")
     parser.add_argument("--eval-split", default="test", help="split evaluated after training")
 
@@ -683,6 +695,7 @@ def run(args: argparse.Namespace) -> int:
         iou_weight=args.iou_weight,
         regress_area=args.regress_area,
         min_radius=args.min_radius,
+        negative_weight=args.negative_weight,
         init=args.init,
     )
     summary = train(config)

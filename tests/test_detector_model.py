@@ -26,6 +26,7 @@ from detector_service.model import (
 from detector_service.train import (
     TrainDetectorConfig,
     YoloDataset,
+    detection_loss,
     evaluate,
     make_targets,
     train,
@@ -131,6 +132,24 @@ def test_neighbourhood_targets_decode_the_same_box_from_every_trained_cell() -> 
         assert (cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2) == pytest.approx(box)
     heat = t["heatmap"][0]
     assert 0.0 < float(heat[5, 11]) < 0.5  # min_radius: a soft neighbour, not a negative
+
+
+def test_negative_weight_scales_only_the_background_term() -> None:
+    targets = make_targets([(41.0, 21.0, 61.0, 31.0)], width=160, height=120)
+    batch = {k: v[None] for k, v in targets.items()}
+    outputs = torch.zeros(1, 5, 30, 40)
+    outputs[:, 0] = -2.0  # a warm background everywhere...
+    outputs[0, 0, 6, 12] = 3.0  # ...and a confident peak at the box's centre cell
+    plain = detection_loss(outputs, batch)
+    heavy = detection_loss(outputs, batch, negative_weight=3.0)
+    peak_only = outputs.clone()
+    peak_only[:, 0] = -20.0  # no background at all: the background term is ~0
+    peak_only[0, 0, 6, 12] = 3.0
+    positive = float(detection_loss(peak_only, batch)["heatmap"])
+    background = float(plain["heatmap"]) - positive
+    assert background > 0.1
+    assert float(heavy["heatmap"]) == pytest.approx(positive + 3.0 * background, rel=1e-4)
+    assert float(heavy["size"]) == float(plain["size"])
 
 
 def test_dataset_flip_mirrors_boxes(tiny_dataset: Path) -> None:
