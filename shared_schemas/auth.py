@@ -71,6 +71,18 @@ def unauthorized(reason: str, invalid: bool) -> Response:
     return response
 
 
+def refusal(authorization: str | None, expected: str) -> Response | None:
+    """The 401 for a request with this ``Authorization`` header, or ``None`` to let it in."""
+    presented = presented_token(authorization)
+    if presented is None:
+        return unauthorized(
+            f"this service needs 'Authorization: {SCHEME} <token>' ({TOKEN_ENV})", False
+        )
+    if not token_matches(presented, expected):
+        return unauthorized("the bearer token is not this service's", True)
+    return None
+
+
 def install_bearer_auth(
     app: Flask, token: str | None, public: Iterable[str] = (HEALTH_PATH,)
 ) -> None:
@@ -89,11 +101,4 @@ def install_bearer_auth(
     def _check_token() -> Response | None:
         if request.path in open_paths:
             return None
-        presented = presented_token(request.headers.get("Authorization"))
-        if presented is None:
-            return unauthorized(
-                f"this service needs 'Authorization: {SCHEME} <token>' ({TOKEN_ENV})", False
-            )
-        if not token_matches(presented, expected):
-            return unauthorized("the bearer token is not this service's", True)
-        return None
+        return refusal(request.environ.get("HTTP_AUTHORIZATION"), expected)

@@ -41,6 +41,32 @@ def request_id_header() -> dict[str, str]:
     return {REQUEST_ID: rid} if rid else {}
 
 
+def accept_request_id(given: str | None) -> str:
+    """The caller's id if it is tame, else a new one."""
+    return given if given and REQUEST_ID_PATTERN.fullmatch(given) else new_request_id()
+
+
+def log_access(
+    access_log: logging.Logger,
+    client: str | None,
+    method: str,
+    path: str,
+    status: int,
+    size: int | None,
+    seconds: float,
+) -> None:
+    """One access-log line: client, request line (path with its query), status, bytes, time."""
+    access_log.info(
+        '%s "%s %s" %s %s %.2fms',
+        client or "-",
+        method,
+        path,
+        status,
+        "-" if size is None else size,
+        1000.0 * seconds,
+    )
+
+
 def install_request_context(
     app: Flask,
     observe: Callable[[str, int, float], None],
@@ -64,8 +90,7 @@ def install_request_context(
     @app.before_request
     def _begin() -> None:
         g.started = time.perf_counter()
-        given = request.environ.get("HTTP_X_REQUEST_ID", "")
-        g.request_id = given if REQUEST_ID_PATTERN.fullmatch(given) else new_request_id()
+        g.request_id = accept_request_id(request.environ.get("HTTP_X_REQUEST_ID"))
         g.request_id_token = current_request_id.set(g.request_id)
 
     @app.after_request
@@ -75,15 +100,14 @@ def install_request_context(
         rule = request.url_rule
         observe(rule.rule if rule is not None else "unmatched", response.status_code, seconds)
         if access_log is not None:
-            size = response.calculate_content_length()
-            access_log.info(
-                '%s "%s %s" %s %s %.2fms',
-                request.remote_addr or "-",
+            log_access(
+                access_log,
+                request.remote_addr,
                 request.method,
                 request.full_path.rstrip("?"),
                 response.status_code,
-                "-" if size is None else size,
-                1000.0 * seconds,
+                response.calculate_content_length(),
+                seconds,
             )
         return response
 

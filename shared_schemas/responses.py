@@ -52,27 +52,36 @@ def read_body(limit: int) -> bytes:
     return data
 
 
+def invalid_answer(exc: ValidationError) -> Response:
+    """400 for a body that is not JSON, 422 naming the fields for one that does not fit."""
+    details = validation_details(exc)
+    if any(d.type == "json_invalid" for d in details):
+        return error_response("invalid_json", "the body is not valid JSON", 400, details)
+    fields = ", ".join(".".join(str(x) for x in d.loc) or "body" for d in details)
+    return error_response("validation_error", f"invalid field(s): {fields}", 422, details)
+
+
+def http_answer(exc: HTTPException) -> Response:
+    """werkzeug's HTTP errors (404, 405, 413, ...) as ``ErrorBody``, keeping their headers."""
+    code = (exc.name or "error").lower().replace(" ", "_")
+    response = error_response(code, exc.description or code, exc.code or 500, [])
+    for name, value in exc.get_headers():
+        if name.lower() != "content-type":  # keep e.g. Allow on a 405
+            response.headers[name] = value
+    return response
+
+
+def unexpected_answer(exc: Exception, log: logging.Logger, method: str, path: str) -> Response:
+    """A 500 that names the exception, logged with its traceback."""
+    log.error("unhandled error on %s %s", method, path, exc_info=exc)
+    return error_response("internal_error", f"{type(exc).__name__}: {exc}", 500, [])
+
+
 def install_error_handlers(app: Flask, log: logging.Logger) -> None:
     """Map validation, HTTP and unexpected errors of ``app`` to ``ErrorBody`` answers."""
-
-    @app.errorhandler(ValidationError)
-    def _invalid(exc: ValidationError) -> Response:
-        details = validation_details(exc)
-        if any(d.type == "json_invalid" for d in details):
-            return error_response("invalid_json", "the body is not valid JSON", 400, details)
-        fields = ", ".join(".".join(str(x) for x in d.loc) or "body" for d in details)
-        return error_response("validation_error", f"invalid field(s): {fields}", 422, details)
-
-    @app.errorhandler(HTTPException)
-    def _http(exc: HTTPException) -> Response:
-        code = (exc.name or "error").lower().replace(" ", "_")
-        response = error_response(code, exc.description or code, exc.code or 500, [])
-        for name, value in exc.get_headers():
-            if name.lower() != "content-type":  # keep e.g. Allow on a 405
-                response.headers[name] = value
-        return response
+    app.register_error_handler(ValidationError, invalid_answer)
+    app.register_error_handler(HTTPException, http_answer)
 
     @app.errorhandler(Exception)
     def _unexpected(exc: Exception) -> Response:
-        log.exception("unhandled error on %s %s", request.method, request.path)
-        return error_response("internal_error", f"{type(exc).__name__}: {exc}", 500, [])
+        return unexpected_answer(exc, log, request.method, request.path)

@@ -18,6 +18,7 @@ carry the request id the app assigned.
 
 from __future__ import annotations
 
+import gc
 from collections.abc import Callable
 from functools import partial
 
@@ -31,7 +32,10 @@ from shared_schemas.request_ids import configure_logging
 
 def _build(factory: Callable[[], Flask]) -> Flask:
     configure_logging()
-    return factory()
+    app = factory()
+    gc.collect()
+    gc.freeze()
+    return app
 
 
 def granian_server(

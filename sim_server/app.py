@@ -17,7 +17,7 @@ from pydantic import BaseModel
 from shared_schemas import encoding
 from shared_schemas.auth import HEALTH_PATH, install_bearer_auth
 from shared_schemas.config import DetectorLink, EnvConfig, ScenarioName
-from shared_schemas.encoding import MSGPACK, MSGPACK_TYPES
+from shared_schemas.encoding import MSGPACK
 from shared_schemas.openapi import SIM_ROUTES, build_openapi
 from shared_schemas.request_ids import install_request_context
 from shared_schemas.responses import (
@@ -29,7 +29,6 @@ from shared_schemas.responses import (
 )
 from shared_schemas.sim import (
     BatchStepRequest,
-    BatchStepResponse,
     EnvCreated,
     EnvList,
     Health,
@@ -43,21 +42,19 @@ from shared_schemas.sim import (
 )
 from shared_schemas.version import PACKAGE_VERSION, PROTOCOL_VERSION
 from shared_schemas.view import ViewSnapshot
+from sim_server.bodies import decode_body, media_type
 from sim_server.env import ChaseEnv
 from sim_server.errors import (
-    DetectorUnavailable,
-    EpisodeOver,
-    InvalidBody,
     InvalidConfig,
     SimError,
-    UnsupportedMediaType,
 )
 from sim_server.imaging import MEDIA_TYPES, OBSERVED_BOX_BGR, TRUE_BOX_BGR, draw_box, encode
 from sim_server.mavlink_link import LinkAddress, LinkError
-from sim_server.mavlink_vehicle import VehicleBusy, VehicleConfig, VehicleTable, vehicle_env_config
+from sim_server.mavlink_vehicle import VehicleConfig, VehicleTable, vehicle_env_config
 from sim_server.metrics import SimMetrics
 from sim_server.registry import EnvRegistry, Reaper
 from sim_server.settings import SimServerSettings
+from sim_server.step_routes import STEP_BATCH_RULE, STEP_ONE_RULE, StepRoutes, Steps
 from sim_server.view import VIEW_PATH, LiveView, page
 from sim_server.world import egl_available
 
@@ -68,18 +65,9 @@ M = TypeVar("M", bound=BaseModel)
 
 
 def parse_body(model: type[M]) -> M:
-    """The request body as ``model``; an empty body means ``{}`` (all defaults)."""
+    """The request body as ``model`` (``bodies.decode_body``: empty means all defaults)."""
     data = read_body(current_app.config["MAX_CONTENT_LENGTH"])
-    if not data.strip():
-        return model.model_validate_json(b"{}")
-    if request.mimetype != JSON and request.mimetype not in MSGPACK_TYPES:
-        raise UnsupportedMediaType(
-            f"send the body as {JSON} or {MSGPACK} (got {request.mimetype or 'no content type'!r})"
-        )
-    try:
-        return encoding.validate(model, data, request.mimetype)
-    except encoding.UndecodableBody as exc:
-        raise InvalidBody(str(exc)) from exc
+    return decode_body(model, data, media_type(request.environ.get("CONTENT_TYPE")))
 
 
 def respond(model: BaseModel) -> Response:
@@ -141,12 +129,7 @@ def create_app(settings: SimServerSettings | None = None) -> Flask:
         attach(slot.env_id, url, settings.mavlink_speedup, settings.mavlink_seed)
         log.info("env %s flies as a MAVLink vehicle on %s", slot.env_id, url)
 
-    def refuse_if_flown(env_id: str) -> None:
-        if vehicles.drives(env_id):
-            raise VehicleBusy(
-                f"env {env_id!r} is flown by its MAVLink vehicle: steer it over MAVLink, "
-                "or DELETE /v1/envs/{id}/mavlink first"
-            )
+    steps = Steps(registry, vehicles, view, metrics, settings.max_batch)
 
     openapi = build_openapi("chaser sim server", PACKAGE_VERSION, SIM_ROUTES)
 
@@ -155,6 +138,15 @@ def create_app(settings: SimServerSettings | None = None) -> Flask:
     access_log = logging.getLogger(f"{log.name}.access") if settings.access_log else None
     install_request_context(app, metrics.observe, access_log)
     install_bearer_auth(app, settings.token_value, public=(HEALTH_PATH, VIEW_PATH))
+    app.wsgi_app = StepRoutes(  # type: ignore[method-assign]
+        app.wsgi_app,
+        steps,
+        settings.max_body_bytes,
+        settings.token_value,
+        metrics.observe,
+        access_log,
+        log,
+    )
 
     @app.errorhandler(SimError)
     def _sim_error(exc: SimError) -> Response:
@@ -229,50 +221,16 @@ def create_app(settings: SimServerSettings | None = None) -> Flask:
         metrics.episodes.inc()
         return respond(result)
 
-    @app.post("/v1/envs/<env_id>/step")
-    def step_env(env_id: str) -> Response:
-        body = parse_body(StepRequest)
-        refuse_if_flown(env_id)
-        with registry.use(env_id) as env:
-            result = env.step_wire(body.action)
-            view.record(env_id, env.config, result)
-        metrics.steps.inc()
-        return respond(result)
+    # The step routes are answered by ``StepRoutes`` (plain WSGI, see step_routes.py);
+    # Flask's two routes take the step requests it hands over (a chunked body, say).
 
-    @app.post("/v1/step")
+    @app.post(STEP_ONE_RULE)
+    def step_env(env_id: str) -> Response:
+        return respond(steps.one(env_id, parse_body(StepRequest)))
+
+    @app.post(STEP_BATCH_RULE)
     def step_batch() -> Response:
-        body = parse_body(BatchStepRequest)
-        if len(body.items) > settings.max_batch:
-            raise InvalidConfig(
-                f"items: {len(body.items)} items, this server takes at most {settings.max_batch}"
-            )
-        ids = [item.env_id for item in body.items]
-        seen: set[str] = set()
-        for env_id in ids:
-            if env_id in seen:
-                raise InvalidConfig(f"items: env {env_id!r} appears more than once")
-            seen.add(env_id)
-            refuse_if_flown(env_id)
-        with registry.use_many(ids) as envs:
-            # Check every env first so a bad item steps none of them.
-            for env_id, env in zip(ids, envs, strict=True):
-                if env.needs_reset:
-                    raise EpisodeOver(f"env {env_id!r}: the episode is over, reset it first")
-            try:
-                results = [
-                    env.batch_step_wire(item.env_id, item.action)
-                    for item, env in zip(body.items, envs, strict=True)
-                ]
-            except DetectorUnavailable:
-                # The envs stepped before the failure moved on unseen by the client:
-                # end them all, so every env of the batch says "reset me" alike.
-                for env in envs:
-                    env.end_episode()
-                raise
-            for result, env in zip(results, envs, strict=True):
-                view.record(result.env_id, env.config, result)
-        metrics.steps.inc(len(results))
-        return respond(BatchStepResponse.model_construct(results=results))
+        return respond(steps.batch(parse_body(BatchStepRequest)))
 
     @app.get("/v1/envs/<env_id>/render")
     def render_env(env_id: str) -> Response:

@@ -41,8 +41,17 @@ def raw(
         sent = dict(headers or {})
         if content_type:
             sent["Content-Type"] = content_type
-        conn.request(method, path, body=body, headers=sent)
-        resp = conn.getresponse()
+        cut_short: OSError | None = None
+        try:
+            conn.request(method, path, body=body, headers=sent)
+        except (BrokenPipeError, ConnectionResetError) as exc:
+            # A server may answer (a 413, say) and close before the whole body is
+            # sent: like curl, still read the answer it sent.
+            cut_short = exc
+        try:
+            resp = conn.getresponse()
+        except (http.client.HTTPException, OSError) as exc:
+            raise exc from cut_short
         return Reply(resp.status, {k.lower(): v for k, v in resp.getheaders()}, resp.read())
     finally:
         conn.close()

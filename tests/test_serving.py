@@ -90,6 +90,11 @@ def test_request_ids_reach_both_services_logs(fresh_weights: Path, tmp_path: Pat
             status, headers = _post(client, path, body, {"X-Request-ID": "no spaces allowed"})
             assert status == 200 and re.fullmatch(r"[0-9a-f]{32}", headers["x-request-id"])
             replaced = headers["x-request-id"]
+            # A step (answered by the plain-WSGI step routes) carries its id along too.
+            step = f"/v1/envs/{env_id}/step"
+            action = b'{"action": [0, 0, 0, 0]}'
+            status, headers = _post(client, step, action, {"X-Request-ID": "trace-8.b"})
+            assert status == 200 and headers["x-request-id"] == "trace-8.b"
             time.sleep(0.3)  # the log line may reach the file just after the answer
     sim_text, det_text = sim_log.read_text(), det_log.read_text()
     assert re.search(r"rid=trace-7\.a: .*\"POST /v1/envs/\w+/reset\" 200", sim_text), sim_text[
@@ -97,6 +102,8 @@ def test_request_ids_reach_both_services_logs(fresh_weights: Path, tmp_path: Pat
     ]
     assert re.search(r"rid=trace-7\.a: .*\"POST /v1/detect\?", det_text), "the id went along"
     assert f"rid={replaced}" in sim_text and f"rid={replaced}" in det_text
+    assert re.search(r"rid=trace-8\.b: .*\"POST /v1/envs/\w+/step\" 200", sim_text)
+    assert re.search(r"rid=trace-8\.b: .*\"POST /v1/detect\?", det_text), "the step's id went on"
 
 
 def _post(

@@ -1,0 +1,42 @@
+"""Request bodies: the media types the sim takes and how a body becomes a model.
+
+One function for the Flask routes and the plain-WSGI step routes
+(``sim_server.step_routes``), so both read a body, and refuse a bad one, the same way.
+"""
+
+from __future__ import annotations
+
+from typing import TypeVar
+
+from pydantic import BaseModel
+
+from shared_schemas import encoding
+from shared_schemas.encoding import JSON, MSGPACK, MSGPACK_TYPES
+from sim_server.errors import InvalidBody, UnsupportedMediaType
+
+M = TypeVar("M", bound=BaseModel)
+BODY_TYPES = (JSON, *MSGPACK_TYPES)
+
+
+def media_type(content_type: str | None) -> str:
+    """The bare, lower-case media type of a ``Content-Type`` (``""`` when there is none)."""
+    return (content_type or "").split(";", 1)[0].strip().lower()
+
+
+def decode_body(model: type[M], data: bytes, media: str) -> M:
+    """``data`` as ``model``; an empty body means ``{}`` (all defaults).
+
+    Raises pydantic's ``ValidationError`` for a body that does not fit (answered 422,
+    or 400 for JSON that does not parse), ``InvalidBody`` for undecodable MessagePack
+    and ``UnsupportedMediaType`` for any other media type.
+    """
+    if not data.strip():
+        return model.model_validate_json(b"{}")
+    if media not in BODY_TYPES:
+        raise UnsupportedMediaType(
+            f"send the body as {JSON} or {MSGPACK} (got {media or 'no content type'!r})"
+        )
+    try:
+        return encoding.validate(model, data, media)
+    except encoding.UndecodableBody as exc:
+        raise InvalidBody(str(exc)) from exc
