@@ -10,6 +10,10 @@ is the median of the rounds' own (paired) values, each steps/s figure the median
 its rounds. Measuring in process once and then over HTTP for a minute read a batched
 ratio anywhere from 0.63 to 0.82 on the same hour's machine.
 
+A second server, started with ``--step-routes flask``, takes the same HTTP rounds
+(``step_routes_through_flask``): what the plain-WSGI step routes
+(``sim_server.step_routes``) save against Flask's own.
+
     python bench/sim_throughput.py [--steps N] [--batch 16] [--rounds 3]
 """
 
@@ -130,14 +134,18 @@ def main() -> None:
     args = parser.parse_args()
     batches = max(1, args.steps // args.batch)
     samples: dict[str, list[float]] = {}
-    with LocalSimServer() as url:
+    flask_only = LocalSimServer(["--step-routes", "flask"])
+    with LocalSimServer() as url, flask_only as flask_url:
         http_single(url, 200)  # warm-up
+        http_single(flask_url, 200)
         runs: dict[str, Callable[[], float]] = {
             "inproc": lambda: in_process(args.steps),
             "inproc_many": lambda: in_process(args.steps, args.batch),
             "single": lambda: http_single(url, args.steps),
+            "single_flask": lambda: http_single(flask_url, args.steps),
             "plain": lambda: http_single_requests(url, args.steps // 2),
             "batched": lambda: http_batched(url, batches, args.batch),
+            "batched_flask": lambda: http_batched(flask_url, batches, args.batch),
             "single_mp": lambda: http_single(url, args.steps, "msgpack"),
             "batched_mp": lambda: http_batched(url, batches, args.batch, "msgpack"),
         }
@@ -161,6 +169,8 @@ def main() -> None:
         "batched_to_in_process_many_envs": paired(ratio, "batched", "inproc_many"),
         "single_to_in_process": paired(ratio, "single", "inproc"),
         "single_step_overhead_ms": paired(overhead_ms, "single", "inproc"),
+        "flask_single_step_overhead_ms": paired(overhead_ms, "single_flask", "inproc"),
+        "flask_batched_to_in_process": paired(ratio, "batched_flask", "inproc"),
         "requests_client_extra_ms": paired(overhead_ms, "plain", "single"),
         "msgpack_batched_to_in_process": paired(ratio, "batched_mp", "inproc"),
         "msgpack_single_step_overhead_ms": paired(overhead_ms, "single_mp", "inproc"),
@@ -191,6 +201,13 @@ def main() -> None:
                 ),
                 "ratio_single_to_in_process": round(med["single_to_in_process"], 3),
                 "single_step_http_overhead_ms": round(med["single_step_overhead_ms"], 3),
+                "step_routes_through_flask": {
+                    "note": "the same over a server started with --step-routes flask",
+                    "http_single_steps_per_s": round(m["single_flask"], 1),
+                    "single_step_http_overhead_ms": round(med["flask_single_step_overhead_ms"], 3),
+                    "http_batched_steps_per_s": round(m["batched_flask"], 1),
+                    "ratio_batched_to_in_process": round(med["flask_batched_to_in_process"], 3),
+                },
                 "requests_client_extra_ms": round(med["requests_client_extra_ms"], 3),
                 "msgpack_http_single_steps_per_s": round(m["single_mp"], 1),
                 "msgpack_http_batched_steps_per_s": round(m["batched_mp"], 1),

@@ -138,15 +138,16 @@ def create_app(settings: SimServerSettings | None = None) -> Flask:
     access_log = logging.getLogger(f"{log.name}.access") if settings.access_log else None
     install_request_context(app, metrics.observe, access_log)
     install_bearer_auth(app, settings.token_value, public=(HEALTH_PATH, VIEW_PATH))
-    app.wsgi_app = StepRoutes(  # type: ignore[method-assign]
-        app.wsgi_app,
-        steps,
-        settings.max_body_bytes,
-        settings.token_value,
-        metrics.observe,
-        access_log,
-        log,
-    )
+    if settings.step_routes == "wsgi":
+        app.wsgi_app = StepRoutes(  # type: ignore[method-assign]
+            app.wsgi_app,
+            steps,
+            settings.max_body_bytes,
+            settings.token_value,
+            metrics.observe,
+            access_log,
+            log,
+        )
 
     @app.errorhandler(SimError)
     def _sim_error(exc: SimError) -> Response:

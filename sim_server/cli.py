@@ -46,6 +46,11 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
         help="log every request with its X-Request-ID (CHASER_SIM_ACCESS_LOG)",
     )
     serve.add_argument(
+        "--step-routes",
+        choices=["wsgi", "flask"],
+        help="who answers the step routes (default wsgi: the plain WSGI fast path)",
+    )
+    serve.add_argument(
         "--mavlink",
         action="append",
         default=[],
@@ -86,6 +91,7 @@ def _serve(args: argparse.Namespace) -> int:
         "detector_url": args.detector_url,
         "graceful_timeout_s": args.graceful_timeout,
         "access_log": args.access_log,
+        "step_routes": args.step_routes,
         "mavlink": args.mavlink or None,
         "mavlink_speedup": args.mavlink_speedup,
         "mavlink_seed": args.mavlink_seed,

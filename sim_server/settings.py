@@ -7,6 +7,8 @@ Every scalar field can also come from the environment (``shared_schemas.env_sett
 
 from __future__ import annotations
 
+from typing import Literal
+
 from pydantic import ConfigDict, Field, SecretStr
 
 from shared_schemas.auth import TOKEN_ENV
@@ -66,3 +68,9 @@ class SimServerSettings(EnvSettings):
         30, ge=1, le=3600, description="on SIGTERM, seconds in-flight requests get to finish"
     )
     access_log: bool = Field(False, description="one log line per request, with its id")
+    step_routes: Literal["wsgi", "flask"] = Field(
+        "wsgi",
+        description="who answers the step routes: the plain WSGI layer in front of Flask "
+        "(sim_server.step_routes, the fast path) or Flask itself (to compare, or to put "
+        "Flask middleware in front of every route)",
+    )

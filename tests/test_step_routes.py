@@ -23,7 +23,7 @@ from shared_schemas.encoding import MSGPACK
 from shared_schemas.sim import BatchStepResponse, StepResult
 from sim_server.app import create_app
 from sim_server.settings import SimServerSettings
-from sim_server.step_routes import STEP_BATCH_RULE, STEP_ONE_RULE, Steps, step_route
+from sim_server.step_routes import STEP_BATCH_RULE, STEP_ONE_RULE, StepRoutes, Steps, step_route
 from trainer_client.local_server import LocalSimServer
 from trainer_client.sim_client import SimClient
 
@@ -223,3 +223,15 @@ def test_an_unexpected_error_is_a_500_that_names_it(
     monkeypatch.undo()
     again = client.post(f"/v1/envs/{env_id}/step", json={"action": [0, 0, 0, 0]})
     assert again.status_code == 200, "the next request is served as usual"
+
+
+@pytest.mark.parametrize("step_routes", ["wsgi", "flask"])
+def test_the_step_routes_setting_picks_who_answers(step_routes: str) -> None:
+    app = create_app(SimServerSettings.model_validate({"step_routes": step_routes}))
+    assert isinstance(app.wsgi_app, StepRoutes) == (step_routes == "wsgi")
+    client = app.test_client()
+    env_id = client.post("/v1/envs", json=STABLE).get_json()["env_id"]
+    client.post(f"/v1/envs/{env_id}/reset", json={"seed": 3})
+    reply = client.post(f"/v1/envs/{env_id}/step", json={"action": [0.5, 0, 0, 0]})
+    assert reply.status_code == 200
+    assert StepResult.model_validate_json(reply.data).info.step == 1
