@@ -22,7 +22,6 @@ from shared_schemas.openapi import SIM_ROUTES, build_openapi
 from shared_schemas.request_ids import install_request_context
 from shared_schemas.responses import (
     JSON,
-    error_response,
     install_error_handlers,
     json_response,
     read_body,
@@ -42,12 +41,8 @@ from shared_schemas.sim import (
 )
 from shared_schemas.version import PACKAGE_VERSION, PROTOCOL_VERSION
 from shared_schemas.view import ViewSnapshot
-from sim_server.bodies import decode_body, media_type
 from sim_server.env import ChaseEnv
-from sim_server.errors import (
-    InvalidConfig,
-    SimError,
-)
+from sim_server.errors import InvalidConfig, SimError
 from sim_server.imaging import MEDIA_TYPES, OBSERVED_BOX_BGR, TRUE_BOX_BGR, draw_box, encode
 from sim_server.mavlink_link import LinkAddress, LinkError
 from sim_server.mavlink_vehicle import VehicleConfig, VehicleTable, vehicle_env_config
@@ -56,6 +51,7 @@ from sim_server.registry import EnvRegistry, Reaper
 from sim_server.settings import SimServerSettings
 from sim_server.step_routes import STEP_BATCH_RULE, STEP_ONE_RULE, StepRoutes, Steps
 from sim_server.view import VIEW_PATH, LiveView, page
+from sim_server.wire import decode_body, media_type, sim_error_answer
 from sim_server.world import egl_available
 
 log = logging.getLogger("chaser.sim")
@@ -149,9 +145,7 @@ def create_app(settings: SimServerSettings | None = None) -> Flask:
             log,
         )
 
-    @app.errorhandler(SimError)
-    def _sim_error(exc: SimError) -> Response:
-        return error_response(exc.code, str(exc), exc.status, [])
+    app.register_error_handler(SimError, sim_error_answer)
 
     install_error_handlers(app, log)
 

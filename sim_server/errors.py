@@ -1,7 +1,7 @@
 """The sim server's exceptions, each carrying the HTTP status it maps to.
 
-The env core raises these without knowing about HTTP; the Flask app turns any
-of them into an ``ErrorBody`` in one place (``app.py``).
+The env core raises these without knowing about HTTP; ``wire.sim_error_answer`` turns
+any of them into an ``ErrorBody``, for the Flask app and the step routes alike.
 """
 
 from __future__ import annotations

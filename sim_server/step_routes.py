@@ -3,12 +3,12 @@ plain WSGI in front of the Flask app.
 
 Why: a training step is one small request, and Flask's per-request machinery (the
 request and app contexts, URL matching, the hooks, a ``Response`` object and its
-header list) cost more than the env step itself. Measured in one process on the
-2-core dev machine (alternating rounds of 300 steps, `bench/hot_path.py`'s kind of
-comparison): the Flask route added ~600 µs to an ~800 µs env step, a plain WSGI
-function doing the same work ~100-200 µs. Part of the difference is the env itself,
-which runs slower after Flask's many short-lived objects have churned the caches
-and the garbage collector.
+header list) cost nearly as much as the env step itself. Measured in one process on the
+2-core dev machine (direct WSGI calls, alternating rounds of 300 steps): the Flask
+route added 520-670 µs to a ~600-900 µs env step, a plain WSGI function doing the
+same work 94-223 µs; over HTTP, ``bench/sim_throughput.py`` compares the two. Part
+of the difference is the env itself, which runs slower after Flask's many
+short-lived objects have churned the caches and the garbage collector.
 
 What stays the same as every other route: the models, the bearer-token check
 (``auth.refusal``), the request id (echoed in ``X-Request-ID``, set for the log lines
@@ -41,14 +41,19 @@ from shared_schemas.request_ids import (
     current_request_id,
     log_access,
 )
-from shared_schemas.responses import error_response, http_answer, invalid_answer, unexpected_answer
+from shared_schemas.responses import http_answer, invalid_answer, unexpected_answer
 from shared_schemas.sim import BatchStepRequest, BatchStepResponse, StepRequest, StepResult
-from sim_server.bodies import decode_body, media_type
-from sim_server.errors import DetectorUnavailable, EpisodeOver, InvalidConfig, SimError
+from sim_server.errors import (
+    DetectorUnavailable,
+    EpisodeOver,
+    InvalidConfig,
+    SimError,
+)
 from sim_server.mavlink_vehicle import VehicleBusy, VehicleTable
 from sim_server.metrics import SimMetrics
 from sim_server.registry import EnvRegistry
 from sim_server.view import LiveView
+from sim_server.wire import decode_body, media_type, sim_error_answer
 
 STEP_ONE_RULE = "/v1/envs/<env_id>/step"
 STEP_BATCH_RULE = "/v1/step"
@@ -224,7 +229,7 @@ class StepRoutes:
                 return 200, [("Content-Type", MSGPACK)], encoding.pack(result)
             return 200, [("Content-Type", JSON)], result.model_dump_json().encode()
         except SimError as exc:
-            return _parts(error_response(exc.code, str(exc), exc.status, []))
+            return _parts(sim_error_answer(exc))
         except ValidationError as exc:
             return _parts(invalid_answer(exc))
         except HTTPException as exc:

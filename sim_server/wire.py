@@ -1,18 +1,21 @@
-"""Request bodies: the media types the sim takes and how a body becomes a model.
+"""The sim's HTTP edge that both of its layers share: bodies in, error answers out.
 
-One function for the Flask routes and the plain-WSGI step routes
-(``sim_server.step_routes``), so both read a body, and refuse a bad one, the same way.
+The Flask app and the plain-WSGI step routes (``sim_server.step_routes``) read a
+body, refuse a bad one and answer a ``SimError`` through these functions, so the two
+cannot drift apart; the env core raises ``SimError``s without knowing about HTTP.
 """
 
 from __future__ import annotations
 
 from typing import TypeVar
 
+from flask import Response
 from pydantic import BaseModel
 
 from shared_schemas import encoding
 from shared_schemas.encoding import JSON, MSGPACK, MSGPACK_TYPES
-from sim_server.errors import InvalidBody, UnsupportedMediaType
+from shared_schemas.responses import error_response
+from sim_server.errors import InvalidBody, SimError, UnsupportedMediaType
 
 M = TypeVar("M", bound=BaseModel)
 BODY_TYPES = (JSON, *MSGPACK_TYPES)
@@ -40,3 +43,8 @@ def decode_body(model: type[M], data: bytes, media: str) -> M:
         return encoding.validate(model, data, media)
     except encoding.UndecodableBody as exc:
         raise InvalidBody(str(exc)) from exc
+
+
+def sim_error_answer(exc: SimError) -> Response:
+    """The ``ErrorBody`` answer of any ``SimError``, with its status."""
+    return error_response(exc.code, str(exc), exc.status, [])
