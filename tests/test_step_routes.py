@@ -48,11 +48,11 @@ def envs(sim: tuple[str, Path]) -> Iterator[tuple[str, str]]:
         yield ids[0], ids[1]
 
 
-def both(url: str, path: str, body: bytes, content_type: str | None, **headers: str) -> list[Reply]:
+def both(url: str, path: str, body: bytes, content_type: str | None) -> list[Reply]:
     """The same request with a Content-Length and chunked."""
     return [
-        raw(url, "POST", path, body, content_type, headers),
-        raw(url, "POST", path, iter([body]), content_type, headers),
+        raw(url, "POST", path, body, content_type),
+        raw(url, "POST", path, iter([body]), content_type),
     ]
 
 
