@@ -14,10 +14,8 @@ import orjson
 from flask import Flask, Response, current_app, request
 from pydantic import BaseModel
 
-from shared_schemas import encoding
 from shared_schemas.auth import HEALTH_PATH, install_bearer_auth
 from shared_schemas.config import DetectorLink, EnvConfig, ScenarioName
-from shared_schemas.encoding import MSGPACK
 from shared_schemas.openapi import SIM_ROUTES, build_openapi
 from shared_schemas.request_ids import install_request_context
 from shared_schemas.responses import (
@@ -51,7 +49,7 @@ from sim_server.registry import EnvRegistry, Reaper
 from sim_server.settings import SimServerSettings
 from sim_server.step_routes import STEP_BATCH_RULE, STEP_ONE_RULE, StepRoutes, Steps
 from sim_server.view import VIEW_PATH, LiveView, page
-from sim_server.wire import decode_body, media_type, sim_error_answer
+from sim_server.wire import decode_body, encoded_answer, media_type, sim_error_answer
 from sim_server.world import egl_available
 
 log = logging.getLogger("chaser.sim")
@@ -61,16 +59,15 @@ M = TypeVar("M", bound=BaseModel)
 
 
 def parse_body(model: type[M]) -> M:
-    """The request body as ``model`` (``bodies.decode_body``: empty means all defaults)."""
+    """The request body as ``model`` (``wire.decode_body``: empty means all defaults)."""
     data = read_body(current_app.config["MAX_CONTENT_LENGTH"])
     return decode_body(model, data, media_type(request.environ.get("CONTENT_TYPE")))
 
 
 def respond(model: BaseModel) -> Response:
     """JSON, or MessagePack when the request's ``Accept`` asks for it (hot routes)."""
-    if encoding.wants_msgpack(request.headers.get("Accept")):
-        return Response(encoding.pack(model), mimetype=MSGPACK)
-    return json_response(model)
+    media, data = encoded_answer(model, request.environ.get("HTTP_ACCEPT"))
+    return Response(data, mimetype=media)
 
 
 def describe(env_id: str, env: ChaseEnv) -> EnvCreated:

@@ -32,9 +32,7 @@ from pydantic import BaseModel, ValidationError
 from werkzeug.exceptions import ClientDisconnected, HTTPException
 from werkzeug.http import HTTP_STATUS_CODES
 
-from shared_schemas import encoding
 from shared_schemas.auth import refusal
-from shared_schemas.encoding import JSON, MSGPACK
 from shared_schemas.request_ids import (
     REQUEST_ID,
     accept_request_id,
@@ -53,7 +51,7 @@ from sim_server.mavlink_vehicle import VehicleBusy, VehicleTable
 from sim_server.metrics import SimMetrics
 from sim_server.registry import EnvRegistry
 from sim_server.view import LiveView
-from sim_server.wire import decode_body, media_type, sim_error_answer
+from sim_server.wire import decode_body, encoded_answer, media_type, sim_error_answer
 
 STEP_ONE_RULE = "/v1/envs/<env_id>/step"
 STEP_BATCH_RULE = "/v1/step"
@@ -225,9 +223,8 @@ class StepRoutes:
                 result = self.steps.batch(decode_body(BatchStepRequest, data, media))
             else:
                 result = self.steps.one(env_id, decode_body(StepRequest, data, media))
-            if encoding.wants_msgpack(environ.get("HTTP_ACCEPT")):
-                return 200, [("Content-Type", MSGPACK)], encoding.pack(result)
-            return 200, [("Content-Type", JSON)], result.model_dump_json().encode()
+            media, answer = encoded_answer(result, environ.get("HTTP_ACCEPT"))
+            return 200, [("Content-Type", media)], answer
         except SimError as exc:
             return _parts(sim_error_answer(exc))
         except ValidationError as exc:

@@ -1,8 +1,9 @@
-"""The sim's HTTP edge that both of its layers share: bodies in, error answers out.
+"""The sim's HTTP edge that both of its layers share: bodies in, answers and errors out.
 
 The Flask app and the plain-WSGI step routes (``sim_server.step_routes``) read a
-body, refuse a bad one and answer a ``SimError`` through these functions, so the two
-cannot drift apart; the env core raises ``SimError``s without knowing about HTTP.
+body, refuse a bad one, encode an answer and answer a ``SimError`` through these
+functions, so the two cannot drift apart; the env core raises ``SimError``s without
+knowing about HTTP.
 """
 
 from __future__ import annotations
@@ -43,6 +44,13 @@ def decode_body(model: type[M], data: bytes, media: str) -> M:
         return encoding.validate(model, data, media)
     except encoding.UndecodableBody as exc:
         raise InvalidBody(str(exc)) from exc
+
+
+def encoded_answer(model: BaseModel, accept: str | None) -> tuple[str, bytes]:
+    """The media type and bytes of an answer: MessagePack when ``Accept`` asks for it."""
+    if encoding.wants_msgpack(accept):
+        return MSGPACK, encoding.pack(model)
+    return JSON, model.model_dump_json().encode()
 
 
 def sim_error_answer(exc: SimError) -> Response:
