@@ -4,6 +4,9 @@ Prints one JSON object:
 
 * ``in_process``: ``Detector.detect_batch`` per frame (ms) at 160x120, 320x240 and
   640x480, batch 1 and batch 16, under ``torch.set_num_threads(1)`` (one core);
+* ``with_a_drone``: one rendered 160x120 sim frame with the intruder in view (noise
+  frames hold no box, so the edge head never runs on them), with the edge head on and
+  off, in alternating rounds: what the edge head costs per frame;
 * ``http``: the round trip through ``DetectorClient`` to a real loopback
   ``chaser detector serve`` (1 worker, 1 torch thread), raw RGB and PNG (client-side
   PNG encoding reported apart), the batch endpoint per frame, and the service's own
@@ -120,6 +123,42 @@ def over_http(url: str, budget_s: float) -> dict[str, Any]:
     return out
 
 
+def drone_frame(width: int = 160, height: int = 120) -> np.ndarray:
+    """A sim frame with the intruder in view: the env's first frame after a seeded reset."""
+    from shared_schemas.config import EnvConfig
+    from sim_server.env import ChaseEnv
+
+    config = EnvConfig.model_validate(
+        {"camera": {"width": width, "height": height}, "seed": 3, "scenario": "straight"}
+    )
+    env = ChaseEnv(config)
+    try:
+        env.reset()
+        return env.frame()
+    finally:
+        env.close()
+
+
+def with_a_drone(model: CenterNet, budget_s: float, rounds: int = 3) -> dict[str, Any]:
+    """Batch-1 ms on a 160x120 frame holding the drone, edge head on against off."""
+    frame = drone_frame()
+    detectors = {"edge_head": Detector(model), "no_edge_head": Detector(model, refine=False)}
+    medians: dict[str, list[float]] = {name: [] for name in detectors}
+    for _ in range(rounds):
+        for name, detector in detectors.items():
+            times = timed(functools.partial(detector.detect, frame), budget_s / rounds)
+            medians[name].append(summary(times)["median_ms"])
+    on, off = statistics.median(medians["edge_head"]), statistics.median(medians["no_edge_head"])
+    return {
+        "has_edge_head": model.refine is not None,
+        "boxes": len(detectors["edge_head"].detect(frame)),
+        "edge_head_median_ms": round(on, 3),
+        "no_edge_head_median_ms": round(off, 3),
+        "rounds_ms": medians,
+        "edge_head_cost_ms": round(on - off, 3),
+    }
+
+
 def vision_loop(url: str, steps: int) -> dict[str, Any]:
     """Env steps/s of one sim env (one sim worker's loop): physics, render, detect over
     HTTP, observe; beside the same env under the oracle (no frame at all)."""
@@ -184,8 +223,10 @@ def main() -> None:
     torch.set_num_threads(1)
     with tempfile.TemporaryDirectory() as scratch:
         path, source = load_or_make(args.weights, Path(scratch))
-        detector = Detector(load_weights(path))
+        model = load_weights(path)
+        detector = Detector(model)
         local = in_process(detector, args.budget)
+        drone = with_a_drone(model, args.budget)
         with LocalDetectorServer(path) as url:
             http = over_http(url, args.budget)
             vision = vision_loop(url, args.vision_steps)
@@ -212,10 +253,11 @@ def main() -> None:
         "weights": source,
         "parameters": detector.parameters,
         "in_process_per_frame": local,
+        "with_a_drone": drone,
         "http": http,
         "ratios": ratios,
         "target_160x120_ms": TARGET_160_MS,
-        "meets_target_160x120": small <= TARGET_160_MS,
+        "meets_target_160x120": max(small, drone["edge_head_median_ms"]) <= TARGET_160_MS,
         "vision_loop": vision,
     }
     print(json.dumps(report, indent=2))

@@ -3,8 +3,9 @@
 ``python -m detector_service.card --weights W --data D --command "..."`` picks the
 default confidence threshold on the validation split (the lowest that puts a box on
 at most 5 % of the frames without an intruder) and writes it into ``W``, evaluates the
-weights on the dataset's held-out test split, times one forward pass per resolution
-on one thread, and writes ``W`` with a ``.json`` suffix. The card also holds the
+weights on the dataset's held-out test split (and again without the edge head, if
+the weights have one), times one forward pass per resolution on one thread on a test
+frame holding a drone, and writes ``W`` with a ``.json`` suffix. The card also holds the
 ``oracle_noise`` measured from those errors (edge jitter, miss rate by distance), the
 numbers that let a policy trained on the fast oracle meet a detector's errors:
 ``detector_noise()`` reads them back for ``chaser train --oracle-noise detector``.
@@ -23,7 +24,13 @@ from typing import Any
 import numpy as np
 import torch
 
-from detector_service.model import Detector, count_parameters, load_weights, save_weights
+from detector_service.model import (
+    CenterNet,
+    Detector,
+    count_parameters,
+    load_weights,
+    save_weights,
+)
 from detector_service.train import DISTANCE_BUCKETS, IOU_HIT, YoloDataset, evaluate, iou
 from shared_schemas.config import OracleNoise
 
@@ -102,15 +109,37 @@ def set_threshold(weights: Path, threshold: float) -> None:
     save_weights(weights, model, extra=payload.get("extra"))
 
 
-def latency_ms(detector: Detector, repeats: int = 50) -> dict[str, float]:
-    """Median ms per forward pass (batch 1, one thread) at each size in LATENCY_SIZES."""
+def drone_frames(data: Path, split: str = "test") -> dict[tuple[int, int], np.ndarray]:
+    """The split's first frame holding a drone at each size in LATENCY_SIZES (if any).
+
+    A frame with a box is the one to time: the edge head only runs on a box.
+    """
+    split_data = YoloDataset(data, split)
+    frames: dict[tuple[int, int], np.ndarray] = {}
+    for i in range(len(split_data)):
+        size = split_data.native_resolution(i)
+        if size in LATENCY_SIZES and size not in frames and split_data.boxes(i):
+            frames[size] = split_data.image(i)
+        if len(frames) == len(LATENCY_SIZES):
+            break
+    return frames
+
+
+def latency_ms(
+    detector: Detector,
+    repeats: int = 50,
+    frames: dict[tuple[int, int], np.ndarray] | None = None,
+) -> dict[str, float]:
+    """Median ms per forward pass (batch 1, one thread) at each size in LATENCY_SIZES,
+    on ``frames`` where given (else uniform noise, which holds no box)."""
     previous = torch.get_num_threads()
     torch.set_num_threads(1)
     rng = np.random.default_rng(0)
     out: dict[str, float] = {}
     try:
         for w, h in LATENCY_SIZES:
-            frame = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
+            given = (frames or {}).get((w, h))
+            frame = given if given is not None else rng.integers(0, 256, (h, w, 3), np.uint8)
             for _ in range(5):
                 detector.detect(frame)
             times = []
@@ -134,6 +163,7 @@ def make_card(
     model = load_weights(weights)
     payload = torch.load(weights, map_location="cpu", weights_only=True)
     evaluation = evaluate(weights, data, "test")
+    frames = drone_frames(data)
     return {
         "weights": weights.name,
         "bytes": weights.stat().st_size,
@@ -142,12 +172,32 @@ def make_card(
         "command": command,
         "train": payload.get("extra", {}).get("train"),
         "run": payload.get("extra", {}).get("run") or run_summary,
+        "init": payload.get("extra", {}).get("init"),
         "data": str(data),
         "threshold": model.config.threshold,
         "threshold_sweep_val": sweep,
         "test": evaluation,
-        "latency_ms_one_thread": latency_ms(Detector(model)),
+        **_without_edge_head(weights, data, model, frames),
+        "latency_ms_one_thread": latency_ms(Detector(model), frames=frames),
         "oracle_noise": oracle_noise(evaluation).model_dump(mode="json"),
+    }
+
+
+def _without_edge_head(
+    weights: Path, data: Path, model: CenterNet, frames: dict[tuple[int, int], np.ndarray]
+) -> dict[str, Any]:
+    """The test split and the latency with the edge head switched off, when there is one:
+    what ``chaser detector serve --no-edge-head`` trades for its lower latency."""
+    if model.refine is None:
+        return {}
+    evaluation = evaluate(weights, data, "test", edge_head=False)
+    keep = ("detection_rate", "mean_iou", "precision", "recall", "edge_jitter")
+    return {
+        "test_without_edge_head": {k: evaluation[k] for k in keep}
+        | {"by_resolution": evaluation["by_resolution"]},
+        "latency_ms_one_thread_without_edge_head": latency_ms(
+            Detector(model, refine=False), frames=frames
+        ),
     }
 
 

@@ -53,6 +53,13 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
         default=None,
         help="log every request with its X-Request-ID (CHASER_DETECTOR_ACCESS_LOG)",
     )
+    serve.add_argument(
+        "--no-edge-head",
+        dest="edge_head",
+        action="store_false",
+        default=None,
+        help="return the regressed boxes unsnapped (CHASER_DETECTOR_EDGE_HEAD=false)",
+    )
     serve.set_defaults(func=_serve)
 
     openapi = sub.add_parser("openapi", help="print the service's OpenAPI document")
@@ -90,6 +97,7 @@ def _serve(args: argparse.Namespace) -> int:
         "max_batch": args.max_batch,
         "graceful_timeout_s": args.graceful_timeout,
         "access_log": args.access_log,
+        "edge_head": args.edge_head,
     }
     try:
         settings = DetectorServerSettings.from_env(

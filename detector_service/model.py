@@ -29,6 +29,8 @@ import torch.nn.functional as F
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from torch import nn
 
+from detector_service.refine import box_from_logits, crop_window, window_origin
+
 WEIGHTS_FORMAT = "chaser-detector/1"
 PAD_MULTIPLE = 16
 """The backbone's deepest stride: inputs are padded to a multiple of it."""
@@ -65,6 +67,19 @@ class DetectorConfig(BaseModel):
     )
     threshold: float = Field(0.3, gt=0.0, lt=1.0, description="default confidence threshold")
     top_k: int = Field(10, ge=1, description="most detections decoded per image")
+    refine_channels: int = Field(
+        0,
+        ge=0,
+        description="width of the full-resolution edge head that snaps small boxes to "
+        "whole pixels (see detector_service.refine); 0: no edge head",
+    )
+    refine_window: int = Field(32, ge=8, description="side of the edge head's window, px")
+    refine_max_size: float = Field(
+        20.0,
+        gt=0.0,
+        description="boxes whose longer side is at most this many pixels are refined; "
+        "at larger sizes a pixel is a small part of the IoU",
+    )
 
 
 @dataclass(frozen=True, slots=True)
@@ -81,12 +96,47 @@ class Detection:
         return (self.x_low, self.y_low, self.x_high, self.y_high)
 
 
+@dataclass(frozen=True, slots=True)
+class Features:
+    """What one forward pass leaves for the edge head, besides the outputs."""
+
+    outputs: torch.Tensor
+    """``(N, 5, ceil(H/4), ceil(W/4))``: heatmap logit, log size, offset."""
+    pixels: torch.Tensor
+    """The normalised input (-1..1)."""
+    stride2: torch.Tensor
+    """The stride-2 features."""
+    stride4: torch.Tensor
+    """The head's stride-4 features."""
+
+
 def _conv(c_in: int, c_out: int, stride: int = 1) -> nn.Sequential:
     return nn.Sequential(
         nn.Conv2d(c_in, c_out, 3, stride=stride, padding=1, bias=False),
         nn.BatchNorm2d(c_out),
         nn.ReLU(inplace=True),
     )
+
+
+class EdgeHead(nn.Module):
+    """Per-pixel "the drone covers this pixel" logits over a window (see refine.py).
+
+    It reads the window's pixels, the stride-2 features and the head's stride-4
+    features, both upsampled to full resolution. (Narrowing the head's features to 8
+    channels first, cheaper, scored a point lower on the test split.)
+    """
+
+    def __init__(self, c2: int, head: int, width: int) -> None:
+        super().__init__()
+        self.layers = nn.Sequential(_conv(3 + c2 + head, width), _conv(width, width))
+        self.logit = nn.Conv2d(width, 1, 1)
+        assert self.logit.bias is not None
+        nn.init.constant_(self.logit.bias, -2.0)  # most pixels of a window are background
+
+    def forward(self, windows: torch.Tensor) -> torch.Tensor:
+        """``(K, 3 + c2 + head, win, win)`` → ``(K, win, win)`` logits."""
+        out: torch.Tensor = self.logit(self.layers(windows))[:, 0]
+        return out
 
 
 class CenterNet(nn.Module):
@@ -107,6 +157,8 @@ class CenterNet(nn.Module):
         self.neck = _conv(h, h)
         self.heat = nn.Conv2d(h, 1, 1)
         self.regress = nn.Conv2d(h, 4, 1)
+        r = self.config.refine_channels
+        self.refine = EdgeHead(c2, h, r) if r else None
         heat_bias, regress_bias = self.heat.bias, self.regress.bias
         assert heat_bias is not None and regress_bias is not None  # nn.Conv2d(bias=True)
         nn.init.zeros_(self.regress.weight)
@@ -117,6 +169,32 @@ class CenterNet(nn.Module):
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         """``(N, 3, H, W)`` RGB in 0..255 (any dtype) → ``(N, 5, ceil(H/4), ceil(W/4))``."""
+        return self._run(images, keep_features=False).outputs
+
+    def features(self, images: torch.Tensor) -> Features:
+        """The outputs and the maps the edge head reads (``refine_logits``)."""
+        return self._run(images, keep_features=True)
+
+    def refine_logits(
+        self, features: Features, windows: list[tuple[int, int, int]]
+    ) -> torch.Tensor:
+        """``(K, win, win)`` edge logits, one window per ``(image index, x0, y0)``."""
+        if self.refine is None:
+            raise DetectorError("this model has no edge head (refine_channels is 0)")
+        win = self.config.refine_window
+        crops = [
+            torch.cat(
+                [
+                    crop_window(features.pixels, 1, n, x0, y0, win),
+                    crop_window(features.stride2, 2, n, x0, y0, win),
+                    crop_window(features.stride4, self.config.stride, n, x0, y0, win),
+                ]
+            )
+            for n, x0, y0 in windows
+        ]
+        return self.refine(torch.stack(crops))
+
+    def _run(self, images: torch.Tensor, keep_features: bool) -> Features:
         if images.ndim != 4 or images.shape[1] != 3:
             raise ImageError(f"expected (N, 3, H, W) RGB, got {tuple(images.shape)}")
         height, width = images.shape[2], images.shape[3]
@@ -124,7 +202,8 @@ class CenterNet(nn.Module):
         pad_h, pad_w = -height % PAD_MULTIPLE, -width % PAD_MULTIPLE
         if pad_h or pad_w:
             x = F.pad(x, (0, pad_w, 0, pad_h))  # 0 is mid-grey after normalising
-        f4 = self.stage4(self.stage2(x))
+        f2 = self.stage2(x)
+        f4 = self.stage4(f2)
         f8 = self.stage8(f4)
         f16 = self.stage16(f8)
         top = F.interpolate(self.lat16(f16), scale_factor=2.0, mode="nearest") + self.lat8(f8)
@@ -132,7 +211,17 @@ class CenterNet(nn.Module):
         y = self.neck(top)
         out = torch.cat([self.heat(y), self.regress(y)], dim=1)
         stride = self.config.stride
-        return out[:, :, : -(-height // stride), : -(-width // stride)]
+        out = out[:, :, : -(-height // stride), : -(-width // stride)]
+        if not (keep_features and self.refine is not None):
+            return Features(out, x, f2, y)
+        # Cropped to the image's own size: beyond it a window reads zeros, on every
+        # side alike, not the padding to a multiple of 16.
+        return Features(
+            out,
+            x[:, :, :height, :width],
+            f2[:, :, : -(-height // 2), : -(-width // 2)],
+            y[:, :, : -(-height // stride), : -(-width // stride)],
+        )
 
 
 def fold_batchnorm(model: CenterNet) -> CenterNet:
@@ -259,9 +348,11 @@ class Detector:
     sets ``torch.set_num_threads(1)`` per worker process itself.
     """
 
-    def __init__(self, model: CenterNet) -> None:
+    def __init__(self, model: CenterNet, refine: bool = True) -> None:
         self.model = fold_batchnorm(model)
         self.config = model.config
+        self.refine = refine and model.refine is not None
+        """Snap small boxes with the edge head (when the weights have one)."""
         self.parameters = count_parameters(model)
         """Of the trained model (folding drops the BatchNorm parameters)."""
 
@@ -285,7 +376,34 @@ class Detector:
             if img.shape != shape:
                 raise ImageError("all frames of a batch must have the same size")
         batch = torch.from_numpy(np.stack(images_rgb)).permute(0, 3, 1, 2)
-        with torch.inference_mode():
-            out = self.model(batch)
         t = self.config.threshold if threshold is None else threshold
-        return decode(out, t, self.config.top_k, self.config.stride)
+        with torch.inference_mode():
+            if not self.refine:
+                return decode(self.model(batch), t, self.config.top_k, self.config.stride)
+            features = self.model.features(batch)
+            found = decode(features.outputs, t, self.config.top_k, self.config.stride)
+            return self._refined(features, found, shape[1], shape[0])
+
+    def _refined(
+        self, features: Features, found: list[list[Detection]], width: int, height: int
+    ) -> list[list[Detection]]:
+        """``found`` with each small box replaced by the edge head's box, where it has one."""
+        win, largest = self.config.refine_window, self.config.refine_max_size
+        windows: list[tuple[int, int, int]] = []
+        which: list[tuple[int, int]] = []
+        for n, dets in enumerate(found):
+            for k, d in enumerate(dets):
+                if max(d.x_high - d.x_low, d.y_high - d.y_low) <= largest:
+                    cx, cy = (d.x_low + d.x_high) / 2.0, (d.y_low + d.y_high) / 2.0
+                    windows.append((n, *window_origin(cx, cy, win, width, height)))
+                    which.append((n, k))
+        if not windows:
+            return found
+        logits = self.model.refine_logits(features, windows)
+        result = [list(dets) for dets in found]
+        for (n, k), (_, x0, y0), window in zip(which, windows, logits, strict=True):
+            d = found[n][k]
+            box = box_from_logits(window, x0, y0, d.box())
+            if box is not None:
+                result[n][k] = Detection(*box, confidence=d.confidence)
+        return result

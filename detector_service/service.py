@@ -47,12 +47,13 @@ class DetectorService:
             stride=detector.config.stride,
             default_threshold=detector.config.threshold,
             top_k=detector.config.top_k,
+            edge_head=detector.refine,
         )
 
     @classmethod
-    def from_file(cls, path: Path) -> DetectorService:
+    def from_file(cls, path: Path, edge_head: bool = True) -> DetectorService:
         """Load ``path`` (``WeightsError`` if it is missing or not a weights file)."""
-        detector = Detector(load_weights(path))
+        detector = Detector(load_weights(path), refine=edge_head)
         digest = hashlib.sha256(path.read_bytes()).hexdigest()
         return cls(detector, path.name, digest)
 

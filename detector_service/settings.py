@@ -55,3 +55,8 @@ class DetectorServerSettings(EnvSettings):
         15, ge=1, le=3600, description="on SIGTERM, seconds in-flight requests get to finish"
     )
     access_log: bool = Field(False, description="one log line per request, with its id")
+    edge_head: bool = Field(
+        True,
+        description="snap small boxes to whole pixels with the weights' edge head, where "
+        "they have one (about 0.3 ms a frame with a box); off for the least latency",
+    )

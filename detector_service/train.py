@@ -45,8 +45,8 @@ from detector_service.model import (
     load_weights,
     save_weights,
 )
+from detector_service.refine import Box, WindowSampler, projection_loss
 
-Box = tuple[float, float, float, float]
 RegressArea = Literal["centre", "neighbourhood"]
 DISTANCE_BUCKETS: tuple[tuple[str, float, float], ...] = (
     ("0-10m", 0.0, 10.0),
@@ -60,6 +60,13 @@ SIZE_BUCKETS: tuple[tuple[str, float, float], ...] = (
     ("16px+", 16.0, math.inf),
 )
 """The true box's longer side: at a few pixels one pixel of error is most of the IoU."""
+CONTRAST_BUCKETS: tuple[tuple[str, float, float], ...] = (
+    ("<3sd", 0.0, 3.0),
+    ("3-10sd", 3.0, 10.0),
+    ("10sd+", 10.0, math.inf),
+)
+"""``box_contrast``: below ~3 standard deviations the drone is hard to tell from noise."""
+CONTRAST_RING_PX = 3
 IOU_HIT = 0.5
 """SPEC §2: a frame counts as detected when the best box overlaps the truth this much."""
 
@@ -104,6 +111,16 @@ class TrainDetectorConfig(BaseModel):
         gt=0.0,
         description="weight of the focal loss's background term: above 1 it cools the "
         "empty frames' heatmaps, which neighbourhood targets warm",
+    )
+    refine_weight: float = Field(
+        1.0, ge=0.0, description="weight of the edge head's projection loss (when it has one)"
+    )
+    refine_jitter: int = Field(
+        4, ge=0, description="most pixels a training window's centre is moved off the box's"
+    )
+    freeze_detector: bool = Field(
+        False,
+        description="train only the edge head, the rest as loaded by ``init`` (a second stage)",
     )
     init: Path | None = Field(None, description="start from these weights (fine-tuning)")
     flip_prob: float = Field(0.5, ge=0.0, le=1.0)
@@ -287,6 +304,7 @@ class YoloDataset(Dataset[dict[str, torch.Tensor]]):
         crop: tuple[int, int] | None = None,
         regress_area: RegressArea = "centre",
         min_radius: int = 0,
+        refine: WindowSampler | None = None,
     ) -> None:
         self.root = Path(root)
         self.split = split
@@ -298,6 +316,7 @@ class YoloDataset(Dataset[dict[str, torch.Tensor]]):
         self.crop = crop if augment else None
         self.regress_area: RegressArea = regress_area
         self.min_radius = min_radius
+        self.refine = refine
         self.rng = np.random.default_rng(seed)
 
     def __len__(self) -> int:
@@ -335,9 +354,11 @@ class YoloDataset(Dataset[dict[str, torch.Tensor]]):
             gain = float(self.rng.uniform(*self.brightness))
             img = np.clip(img.astype(np.float32) * gain, 0, 255).astype(np.uint8)
         image = torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1)
+        windows = self.refine.sample(boxes, width, height, self.rng) if self.refine else {}
         return {
             "image": image,
             **make_targets(boxes, width, height, self.stride, self.regress_area, self.min_radius),
+            **windows,
         }
 
     def _random_crop(
@@ -400,7 +421,19 @@ def train(config: TrainDetectorConfig) -> dict[str, Any]:
     torch.set_num_threads(config.threads)
     model = CenterNet(config.model)
     if config.init is not None:
-        model.load_state_dict(load_weights(config.init).state_dict())
+        _load_init(model, config.init)
+    if config.freeze_detector and (config.init is None or model.refine is None):
+        raise DetectorError(
+            "freeze_detector trains only the edge head: it needs init weights "
+            "and refine_channels > 0"
+        )
+    refine = (
+        WindowSampler(
+            config.model.refine_window, config.model.refine_max_size, config.refine_jitter
+        )
+        if model.refine is not None
+        else None
+    )
     dataset = YoloDataset(
         config.data,
         "train",
@@ -412,6 +445,7 @@ def train(config: TrainDetectorConfig) -> dict[str, Any]:
         crop=config.crop,
         regress_area=config.regress_area,
         min_radius=config.min_radius,
+        refine=refine,
     )
     if len(dataset) == 0:
         raise DatasetError(f"{config.data}: the train split is empty")
@@ -420,8 +454,9 @@ def train(config: TrainDetectorConfig) -> dict[str, Any]:
     total_steps = config.epochs * len(sampler)
     if config.max_steps is not None:
         total_steps = min(total_steps, config.max_steps)
+    trained = model.refine if config.freeze_detector and model.refine is not None else model
     optimiser = torch.optim.AdamW(
-        model.parameters(), lr=config.lr, weight_decay=config.weight_decay
+        trained.parameters(), lr=config.lr, weight_decay=config.weight_decay
     )
     scheduler = torch.optim.lr_scheduler.OneCycleLR(
         optimiser, max_lr=config.lr, total_steps=max(total_steps, 2), pct_start=0.1
@@ -432,20 +467,12 @@ def train(config: TrainDetectorConfig) -> dict[str, Any]:
     epoch_losses: list[float] = []
     step_losses: list[float] = []
     stopped = "epochs"
-    model.train()
+    model.eval()  # a frozen detector keeps its BatchNorm statistics
+    trained.train()
     for _ in range(config.epochs):
         running, batches = 0.0, 0
         for batch in loader:
-            outputs = model(batch["image"])
-            losses = detection_loss(
-                outputs,
-                batch,
-                config.size_weight,
-                config.offset_weight,
-                config.iou_weight,
-                config.model.stride,
-                config.negative_weight,
-            )
+            losses = _losses(model, batch, config)
             optimiser.zero_grad(set_to_none=True)
             losses["loss"].backward()
             optimiser.step()
@@ -488,10 +515,73 @@ def train(config: TrainDetectorConfig) -> dict[str, Any]:
         "step_losses": [round(v, 5) for v in step_losses],
     }
     run = {k: summary[k] for k in ("epochs", "steps", "stopped_by", "seconds", "images_per_s")}
-    save_weights(config.out, model, extra={"train": config.model_dump(mode="json"), "run": run})
+    extra: dict[str, Any] = {"train": config.model_dump(mode="json"), "run": run}
+    if config.init is not None:  # the stage before, so a two-stage card tells both
+        extra["init"] = _init_extra(config.init)
+    save_weights(config.out, model, extra=extra)
     if config.evaluate_val and (config.data / "meta" / "val.jsonl").is_file():
         summary["val"] = evaluate(config.out, config.data, "val")
     return summary
+
+
+def _load_init(model: CenterNet, path: Path) -> None:
+    """``path``'s weights into ``model``; an edge head the file lacks keeps its init."""
+    state = load_weights(path).state_dict()
+    missing, unexpected = model.load_state_dict(state, strict=False)
+    foreign = unexpected + [k for k in missing if not k.startswith("refine.")]
+    if foreign:
+        raise DetectorError(f"{path}: weights do not match the model ({', '.join(foreign)})")
+
+
+def _init_extra(path: Path) -> dict[str, Any]:
+    """The training record saved in the ``init`` weights (empty when they have none)."""
+    payload = torch.load(path, map_location="cpu", weights_only=True)
+    record = payload.get("extra") or {}
+    return {k: record[k] for k in ("train", "run", "init") if k in record}
+
+
+def _losses(
+    model: CenterNet, batch: dict[str, torch.Tensor], config: TrainDetectorConfig
+) -> dict[str, torch.Tensor]:
+    """The detection loss, plus the edge head's (``refine``) when the model has one."""
+    if model.refine is None:
+        return detection_loss(
+            model(batch["image"]),
+            batch,
+            config.size_weight,
+            config.offset_weight,
+            config.iou_weight,
+            config.model.stride,
+            config.negative_weight,
+        )
+    if config.freeze_detector:
+        with torch.no_grad():
+            features = model.features(batch["image"])
+        losses = {"loss": features.outputs.new_zeros(())}
+    else:
+        features = model.features(batch["image"])
+        losses = detection_loss(
+            features.outputs,
+            batch,
+            config.size_weight,
+            config.offset_weight,
+            config.iou_weight,
+            config.model.stride,
+            config.negative_weight,
+        )
+    valid = batch["refine_valid"]
+    keep = [n for n, v in enumerate(valid.tolist()) if v > 0]
+    if keep:
+        origins = batch["refine_origin"].tolist()
+        logits = model.refine_logits(features, [(n, *origins[n]) for n in keep])
+        edge = projection_loss(
+            logits, batch["refine_cols"][keep], batch["refine_rows"][keep], valid[keep]
+        )
+    else:
+        edge = losses["loss"].new_zeros(())
+    losses["refine"] = edge
+    losses["loss"] = losses["loss"] + config.refine_weight * edge
+    return losses
 
 
 # ---- evaluation ---------------------------------------------------------------------------
@@ -514,6 +604,29 @@ def relative_edge_errors(found: Box, truth: Box) -> tuple[float, float, float, f
         (found[2] - truth[2]) / w,
         (found[3] - truth[3]) / h,
     )
+
+
+def box_contrast(image_rgb: np.ndarray, box: Box, ring: int = CONTRAST_RING_PX) -> float:
+    """How far the box's most distinct pixel lies from its surroundings, in grey levels
+    over the surroundings' standard deviation (at least 1 grey level).
+
+    The surroundings are the pixels within ``ring`` px outside the box. Night, haze,
+    noise, blur and a background of the drone's own colour all lower it: the measure
+    of how visible the drone is in the frame, which the conditions only suggest.
+    """
+    grey = image_rgb.astype(np.float32).mean(axis=2)
+    height, width = grey.shape
+    x0, y0 = max(math.floor(box[0]), 0), max(math.floor(box[1]), 0)
+    x1, y1 = min(math.ceil(box[2]), width), min(math.ceil(box[3]), height)
+    ox0, oy0 = max(x0 - ring, 0), max(y0 - ring, 0)
+    ox1, oy1 = min(x1 + ring, width), min(y1 + ring, height)
+    outer = grey[oy0:oy1, ox0:ox1]
+    inside = np.zeros(outer.shape, dtype=bool)
+    inside[y0 - oy0 : y1 - oy0, x0 - ox0 : x1 - ox0] = True
+    around, pixels = outer[~inside], outer[inside]
+    if around.size == 0 or pixels.size == 0:
+        return 0.0
+    return float(np.max(np.abs(pixels - around.mean())) / max(float(around.std()), 1.0))
 
 
 def _ratio(num: float, den: float) -> float | None:
@@ -581,8 +694,10 @@ def evaluate(
     split: str = "test",
     threshold: float | None = None,
     threads: int | None = None,
+    edge_head: bool = True,
 ) -> dict[str, Any]:
-    """Precision, recall, mean IoU and detection rate on one split, with breakdowns.
+    """Precision, recall, mean IoU and detection rate on one split, with breakdowns
+    (the boxes snapped by the weights' edge head unless ``edge_head`` is False).
 
     * precision / recall: every detection above the threshold, greedily matched at
       IoU >= 0.5 (a split with no detections has precision ``None``);
@@ -591,6 +706,7 @@ def evaluate(
     * ``edge_jitter``: over detected frames, the RMS error of the best box's edges as
       a fraction of the true box's size (what ``OracleNoise.edge_jitter`` mimics);
     * ``by_box_size`` (the true box's longer side: under 4, 4-8, 8-16, 16+ px),
+      ``by_contrast`` (``box_contrast`` of the first true box: under 3, 3-10, 10+ sd),
       ``by_distance`` (0-10, 10-20, 20+ m) and ``by_condition`` (fog / clear,
       night / day) and ``by_resolution`` (WxH), each with the same keys;
       ``negative_false_alarm_rate`` is the share of empty frames with any box;
@@ -602,10 +718,11 @@ def evaluate(
         torch.set_num_threads(threads)
     root = Path(dataset_dir)
     data = YoloDataset(root, split)
-    detector = Detector(load_weights(weights))
+    detector = Detector(load_weights(weights), refine=edge_head)
     overall = _Tally()
     by_distance = {name: _Tally() for name, _, _ in DISTANCE_BUCKETS}
     by_box_size = {name: _Tally() for name, _, _ in SIZE_BUCKETS}
+    by_contrast = {name: _Tally() for name, _, _ in CONTRAST_BUCKETS}
     by_condition = {name: _Tally() for name in ("fog", "clear", "night", "day")}
     by_resolution: dict[str, _Tally] = {}
     hull_overall = _Tally()
@@ -614,7 +731,8 @@ def evaluate(
     start = time.perf_counter()
     for i, record in enumerate(data.records):
         truths = data.boxes(i)
-        dets = detector.detect(data.image(i), threshold)
+        image = data.image(i)
+        dets = detector.detect(image, threshold)
         overall.add(truths, dets)
         bucket = _bucket(record.get("distance_m"), DISTANCE_BUCKETS) if truths else None
         if bucket is not None:
@@ -624,6 +742,9 @@ def evaluate(
             size_bucket = _bucket(longest, SIZE_BUCKETS)
             assert size_bucket is not None  # the buckets cover 0..inf
             by_box_size[size_bucket].add(truths, dets)
+            contrast_bucket = _bucket(box_contrast(image, truths[0]), CONTRAST_BUCKETS)
+            assert contrast_bucket is not None
+            by_contrast[contrast_bucket].add(truths, dets)
         by_condition["fog" if record.get("fog") else "clear"].add(truths, dets)
         by_condition["night" if record.get("night") else "day"].add(truths, dets)
         size = f"{record['width']}x{record['height']}"
@@ -644,6 +765,7 @@ def evaluate(
         "negative_false_alarm_rate": _ratio(false_alarms, negatives),
         "by_distance": {k: v.result() for k, v in by_distance.items()},
         "by_box_size": {k: v.result() for k, v in by_box_size.items()},
+        "by_contrast": {k: v.result() for k, v in by_contrast.items()},
         "by_condition": {k: v.result() for k, v in by_condition.items()},
         "by_resolution": {k: v.result() for k, v in sorted(by_resolution.items())},
         "vs_hull": {
@@ -677,8 +799,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--negative-weight", type=float, default=d.negative_weight, help="focal background"
     )
+    parser.add_argument(
+        "--refine-channels",
+        type=int,
+        default=None,
+        help="edge head width, 0 for none (default: as the --init weights, else none)",
+    )
+    parser.add_argument("--refine-weight", type=float, default=d.refine_weight)
+    parser.add_argument(
+        "--freeze-detector",
+        action="store_true",
+        help="train only the edge head over the --init weights",
+    )
     parser.add_argument("--init", type=Path, default=None, help="fine-tune these weights")
     parser.add_argument("--eval-split", default="test", help="split evaluated after training")
+
+
+def _architecture(init: Path | None, refine_channels: int | None) -> DetectorConfig:
+    """The ``init`` weights' architecture (the default without), with the edge head asked for."""
+    config = load_weights(init).config if init is not None else DetectorConfig()
+    if refine_channels is None:
+        return config
+    return config.model_copy(update={"refine_channels": refine_channels})
 
 
 def run(args: argparse.Namespace) -> int:
@@ -696,7 +838,10 @@ def run(args: argparse.Namespace) -> int:
         regress_area=args.regress_area,
         min_radius=args.min_radius,
         negative_weight=args.negative_weight,
+        refine_weight=args.refine_weight,
+        freeze_detector=args.freeze_detector,
         init=args.init,
+        model=_architecture(args.init, args.refine_channels),
     )
     summary = train(config)
     summary.pop("step_losses")

@@ -93,6 +93,9 @@ class ModelInfo(WireModel):
     stride: int
     default_threshold: float
     top_k: int = Field(description="most boxes returned per image")
+    edge_head: bool = Field(
+        False, description="whether small boxes are snapped to whole pixels by an edge head"
+    )
 
 
 class DetectorLimits(WireModel):

@@ -26,6 +26,7 @@ from detector_service.model import (
 from detector_service.train import (
     TrainDetectorConfig,
     YoloDataset,
+    box_contrast,
     detection_loss,
     evaluate,
     make_targets,
@@ -211,6 +212,22 @@ def test_tiny_training_and_evaluation(tiny_dataset: Path, tmp_path: Path) -> Non
     assert sum(v["frames"] for v in report["by_distance"].values()) == 4
     assert set(report["by_box_size"]) == {"<4px", "4-8px", "8-16px", "16px+"}
     assert sum(v["visible_frames"] for v in report["by_box_size"].values()) == 4
+    assert set(report["by_contrast"]) == {"<3sd", "3-10sd", "10sd+"}
+    assert sum(v["visible_frames"] for v in report["by_contrast"].values()) == 4
+
+
+def test_box_contrast_tells_a_drone_from_noise() -> None:
+    rng = np.random.default_rng(0)
+    image = np.clip(rng.normal(120.0, 4.0, (40, 60, 3)), 0, 255).astype(np.uint8)
+    box = (20.0, 10.0, 26.0, 13.0)
+    faint = box_contrast(image, box)
+    assert faint < 3.0  # noise only: its largest pixel is a few sd at most
+    image[10:13, 21:25] = 30  # a dark drone inside the box
+    assert box_contrast(image, box) > 10.0
+    flat = np.full((40, 60, 3), 90, dtype=np.uint8)
+    flat[10:13, 20:26] = 80
+    assert box_contrast(flat, box) == 10.0  # 10 grey levels over the floor of 1
+    assert box_contrast(flat, (0.0, 0.0, 60.0, 40.0)) == 0.0  # no surroundings in the frame
 
 
 def test_oracle_noise_from_an_evaluation_by_hand() -> None:
