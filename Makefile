@@ -72,18 +72,15 @@ policy: venv
 	$(BIN)/python -m trainer_client.ship runs/shipped --policy-file best_policy.pt \
 		--command "$(POLICY_CMD) && python -m trainer_client.select runs/shipped --every 4 --episodes 3"
 
-# Generate the detector's data, train the shipped detector weights (the detector, then
-# its edge head over the frozen detector) and write their model card with the measured
-# oracle noise (about 26 + 42 + 14 + 4 min on 2 cores).
+# Generate the detector's data, train the shipped detector weights and write their model
+# card with the measured oracle noise (about 26 + 42 + 3 min on 2 cores).
 DETECTOR_DATA_CMD := chaser detector dataset --out data/detector --train 12000 --val 600 --test 2000 --seed 0
 DETECTOR_TRAIN_CMD := chaser detector train --data data/detector --out detector_service/weights/detector.pt --epochs 20 --batch 32 --lr 3e-3 --seed 0 --threads 2 --max-minutes 55 --eval-split val --regress-area neighbourhood --min-radius 1 --iou-weight 1 --negative-weight 3
-DETECTOR_EDGE_CMD := chaser detector train --data data/detector --init detector_service/weights/detector.pt --out detector_service/weights/detector.pt --freeze-detector --refine-channels 16 --epochs 8 --batch 32 --lr 3e-3 --seed 0 --threads 2 --max-minutes 30 --eval-split val
 detector: venv
 	$(BIN)/$(DETECTOR_DATA_CMD)
 	$(BIN)/$(DETECTOR_TRAIN_CMD)
-	$(BIN)/$(DETECTOR_EDGE_CMD)
 	$(BIN)/python -m detector_service.card --data data/detector \
-		--command "$(DETECTOR_DATA_CMD) && $(DETECTOR_TRAIN_CMD) && $(DETECTOR_EDGE_CMD)"
+		--command "$(DETECTOR_DATA_CMD) && $(DETECTOR_TRAIN_CMD)"
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache

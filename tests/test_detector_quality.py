@@ -34,9 +34,6 @@ DETECTION_RATE_FLOOR = 0.7
 """Of the held-out frames (3-30 m, boxes 2-10 px tall, labelled with the drone's own
 pixels): the card says 80 %, below the issue's 99.5 % target, which these weights
 miss; the README says why."""
-EDGE_HEAD_IOU_GAIN = 0.05
-"""The edge head snaps small boxes to whole pixels: on the test split it lifts the
-mean IoU from 0.66 to 0.8; fresh frames must show at least this much of it."""
 CHASE_DETECTION_FLOOR = 0.75
 """Of the frames of a real chase at 320x240, scored against the oracle's hull boxes
 (boxes ~5 px tall; 81-94 % measured on seeds 11-13)."""
@@ -69,9 +66,6 @@ def test_detection_rate_on_fresh_frames(fresh_frames: Path, card: dict) -> None:
     assert report["detection_rate"] >= DETECTION_RATE_FLOOR, report
     assert report["detection_rate"] >= card["test"]["detection_rate"] - CARD_MARGIN, report
     assert report["negative_false_alarm_rate"] <= 0.1, report
-    plain = evaluate(SHIPPED_WEIGHTS, fresh_frames, "test", threads=1, edge_head=False)
-    assert report["mean_iou"] >= plain["mean_iou"] + EDGE_HEAD_IOU_GAIN, (report, plain)
-    assert report["detection_rate"] >= plain["detection_rate"] - 0.01, (report, plain)
 
 
 def test_measured_oracle_noise_is_the_cards(card: dict) -> None:
