@@ -171,11 +171,34 @@ class CenterNet(nn.Module):
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         """``(N, 3, H, W)`` RGB in 0..255 (any dtype) → ``(N, 5, ceil(H/4), ceil(W/4))``."""
-        return self._run(images, keep_features=False).outputs
+        return self.features(images).outputs
 
     def features(self, images: torch.Tensor) -> Features:
         """The outputs and the maps the edge head reads (``refine_logits``)."""
-        return self._run(images, keep_features=True)
+        if images.ndim != 4 or images.shape[1] != 3:
+            raise ImageError(f"expected (N, 3, H, W) RGB, got {tuple(images.shape)}")
+        height, width = images.shape[2], images.shape[3]
+        x = images.float() * (1.0 / 127.5) - 1.0
+        pad_h, pad_w = -height % PAD_MULTIPLE, -width % PAD_MULTIPLE
+        if pad_h or pad_w:
+            x = F.pad(x, (0, pad_w, 0, pad_h))  # 0 is mid-grey after normalising
+        f2 = self.stage2(x)
+        f4 = self.stage4(f2)
+        f8 = self.stage8(f4)
+        f16 = self.stage16(f8)
+        top = F.interpolate(self.lat16(f16), scale_factor=2.0, mode="nearest") + self.lat8(f8)
+        top = F.interpolate(top, scale_factor=2.0, mode="nearest") + self.lat4(f4)
+        y = self.neck(top)
+        out = torch.cat([self.heat(y), self.regress(y)], dim=1)
+        stride = self.config.stride
+        # All cropped to the image's own size (views, no copies): beyond it a window
+        # reads zeros, on every side alike, not the padding to a multiple of 16.
+        return Features(
+            out[:, :, : -(-height // stride), : -(-width // stride)],
+            x[:, :, :height, :width],
+            f2[:, :, : -(-height // 2), : -(-width // 2)],
+            y[:, :, : -(-height // stride), : -(-width // stride)],
+        )
 
     def refine_logits(
         self, features: Features, windows: list[tuple[int, int, int]]
@@ -195,35 +218,6 @@ class CenterNet(nn.Module):
             for n, x0, y0 in windows
         ]
         return self.refine(torch.stack(crops))
-
-    def _run(self, images: torch.Tensor, keep_features: bool) -> Features:
-        if images.ndim != 4 or images.shape[1] != 3:
-            raise ImageError(f"expected (N, 3, H, W) RGB, got {tuple(images.shape)}")
-        height, width = images.shape[2], images.shape[3]
-        x = images.float() * (1.0 / 127.5) - 1.0
-        pad_h, pad_w = -height % PAD_MULTIPLE, -width % PAD_MULTIPLE
-        if pad_h or pad_w:
-            x = F.pad(x, (0, pad_w, 0, pad_h))  # 0 is mid-grey after normalising
-        f2 = self.stage2(x)
-        f4 = self.stage4(f2)
-        f8 = self.stage8(f4)
-        f16 = self.stage16(f8)
-        top = F.interpolate(self.lat16(f16), scale_factor=2.0, mode="nearest") + self.lat8(f8)
-        top = F.interpolate(top, scale_factor=2.0, mode="nearest") + self.lat4(f4)
-        y = self.neck(top)
-        out = torch.cat([self.heat(y), self.regress(y)], dim=1)
-        stride = self.config.stride
-        out = out[:, :, : -(-height // stride), : -(-width // stride)]
-        if not (keep_features and self.refine is not None):
-            return Features(out, x, f2, y)
-        # Cropped to the image's own size: beyond it a window reads zeros, on every
-        # side alike, not the padding to a multiple of 16.
-        return Features(
-            out,
-            x[:, :, :height, :width],
-            f2[:, :, : -(-height // 2), : -(-width // 2)],
-            y[:, :, : -(-height // stride), : -(-width // stride)],
-        )
 
 
 def fold_batchnorm(model: CenterNet) -> CenterNet:

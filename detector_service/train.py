@@ -540,35 +540,33 @@ def _init_extra(path: Path) -> dict[str, Any]:
     return {k: record[k] for k in ("train", "run", "init") if k in record}
 
 
+def _detection_terms(
+    outputs: torch.Tensor, batch: dict[str, torch.Tensor], config: TrainDetectorConfig
+) -> dict[str, torch.Tensor]:
+    return detection_loss(
+        outputs,
+        batch,
+        config.size_weight,
+        config.offset_weight,
+        config.iou_weight,
+        config.model.stride,
+        config.negative_weight,
+    )
+
+
 def _losses(
     model: CenterNet, batch: dict[str, torch.Tensor], config: TrainDetectorConfig
 ) -> dict[str, torch.Tensor]:
     """The detection loss, plus the edge head's (``refine``) when the model has one."""
     if model.refine is None:
-        return detection_loss(
-            model(batch["image"]),
-            batch,
-            config.size_weight,
-            config.offset_weight,
-            config.iou_weight,
-            config.model.stride,
-            config.negative_weight,
-        )
+        return _detection_terms(model(batch["image"]), batch, config)
     if config.freeze_detector:
         with torch.no_grad():
             features = model.features(batch["image"])
         losses = {"loss": features.outputs.new_zeros(())}
     else:
         features = model.features(batch["image"])
-        losses = detection_loss(
-            features.outputs,
-            batch,
-            config.size_weight,
-            config.offset_weight,
-            config.iou_weight,
-            config.model.stride,
-            config.negative_weight,
-        )
+        losses = _detection_terms(features.outputs, batch, config)
     valid = batch["refine_valid"]
     keep = [n for n, v in enumerate(valid.tolist()) if v > 0]
     if keep:
