@@ -30,6 +30,7 @@ from detector_service.model import (
     count_parameters,
     load_weights,
     save_weights,
+    weights_extra,
 )
 from detector_service.train import DISTANCE_BUCKETS, IOU_HIT, YoloDataset, evaluate, iou
 from shared_schemas.config import OracleNoise
@@ -103,10 +104,9 @@ def choose_threshold(
 
 def set_threshold(weights: Path, threshold: float) -> None:
     """Rewrite ``weights`` with ``threshold`` as the model's default."""
-    payload = torch.load(weights, map_location="cpu", weights_only=True)
     model = load_weights(weights)
     model.config = model.config.model_copy(update={"threshold": threshold})
-    save_weights(weights, model, extra=payload.get("extra"))
+    save_weights(weights, model, extra=weights_extra(weights))
 
 
 def drone_frames(data: Path, split: str = "test") -> dict[tuple[int, int], np.ndarray]:
@@ -161,7 +161,7 @@ def make_card(
     sweep = threshold_sweep(weights, data, "val")
     set_threshold(weights, choose_threshold(sweep))
     model = load_weights(weights)
-    payload = torch.load(weights, map_location="cpu", weights_only=True)
+    extra = weights_extra(weights)
     evaluation = evaluate(weights, data, "test")
     frames = drone_frames(data)
     return {
@@ -170,9 +170,9 @@ def make_card(
         "parameters": count_parameters(model),
         "architecture": model.config.model_dump(mode="json"),
         "command": command,
-        "train": payload.get("extra", {}).get("train"),
-        "run": payload.get("extra", {}).get("run") or run_summary,
-        "init": payload.get("extra", {}).get("init"),
+        "train": extra.get("train"),
+        "run": extra.get("run") or run_summary,
+        "init": extra.get("init"),
         "data": str(data),
         "threshold": model.config.threshold,
         "threshold_sweep_val": sweep,

@@ -317,9 +317,8 @@ def save_weights(path: Path | str, model: CenterNet, extra: dict[str, Any] | Non
     os.replace(tmp, path)
 
 
-def load_weights(path: Path | str) -> CenterNet:
-    """The model of a weights file, in eval mode; safe to load (``weights_only=True``)."""
-    path = Path(path)
+def _read_payload(path: Path) -> dict[str, Any]:
+    """A weights file's dict, checked for its format; safe to load (``weights_only``)."""
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
     except FileNotFoundError as exc:
@@ -328,6 +327,19 @@ def load_weights(path: Path | str) -> CenterNet:
         raise WeightsError(f"{path}: not a readable weights file ({exc})") from exc
     if not isinstance(payload, dict) or payload.get("format") != WEIGHTS_FORMAT:
         raise WeightsError(f"{path}: not a {WEIGHTS_FORMAT} weights file")
+    return payload
+
+
+def weights_extra(path: Path | str) -> dict[str, Any]:
+    """The record saved beside a weights file's model (``save_weights``'s ``extra``)."""
+    extra: dict[str, Any] = _read_payload(Path(path)).get("extra") or {}
+    return extra
+
+
+def load_weights(path: Path | str) -> CenterNet:
+    """The model of a weights file, in eval mode."""
+    path = Path(path)
+    payload = _read_payload(path)
     try:
         config = DetectorConfig.model_validate(payload["config"])
         model = CenterNet(config)

@@ -44,6 +44,7 @@ from detector_service.model import (
     count_parameters,
     load_weights,
     save_weights,
+    weights_extra,
 )
 from detector_service.refine import Box, WindowSampler, projection_loss
 
@@ -419,14 +420,14 @@ def train(config: TrainDetectorConfig) -> dict[str, Any]:
     """Train, save the weights atomically to ``config.out``, and return a summary."""
     torch.manual_seed(config.seed)
     torch.set_num_threads(config.threads)
-    model = CenterNet(config.model)
-    if config.init is not None:
-        _load_init(model, config.init)
-    if config.freeze_detector and (config.init is None or model.refine is None):
+    if config.freeze_detector and (config.init is None or not config.model.refine_channels):
         raise DetectorError(
             "freeze_detector trains only the edge head: it needs init weights "
             "and refine_channels > 0"
         )
+    model = CenterNet(config.model)
+    if config.init is not None:
+        _load_init(model, config.init)
     refine = (
         WindowSampler(
             config.model.refine_window, config.model.refine_max_size, config.refine_jitter
@@ -535,8 +536,7 @@ def _load_init(model: CenterNet, path: Path) -> None:
 
 def _init_extra(path: Path) -> dict[str, Any]:
     """The training record saved in the ``init`` weights (empty when they have none)."""
-    payload = torch.load(path, map_location="cpu", weights_only=True)
-    record = payload.get("extra") or {}
+    record = weights_extra(path)
     return {k: record[k] for k in ("train", "run", "init") if k in record}
 
 
