@@ -38,7 +38,7 @@ from shared_schemas.config import OracleNoise
 SHIPPED_WEIGHTS = Path(__file__).resolve().parent / "weights" / "detector.pt"
 SHIPPED_CARD = SHIPPED_WEIGHTS.with_suffix(".json")
 LATENCY_SIZES: tuple[tuple[int, int], ...] = ((160, 120), (320, 240), (640, 480))
-THRESHOLDS = (0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.4, 0.5)
+THRESHOLDS = (0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.45, 0.5)
 MAX_FALSE_ALARM = 0.05
 """Most negative (no-intruder) validation frames the chosen threshold may put a box on."""
 

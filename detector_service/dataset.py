@@ -108,7 +108,12 @@ class DatasetConfig(BaseModel):
         (50.0, 500.0), description="haze: distance at which 95 % of the light is fog"
     )
     blur_prob: float = Field(0.3, ge=0.0, le=1.0, description="share with motion blur")
-    blur_px: tuple[int, int] = Field((3, 9), description="motion blur kernel length")
+    blur_deg: Range = Field(
+        (0.35, 1.15),
+        description="motion blur: the angle the camera turns during the exposure (90 deg/s "
+        "for 4-13 ms), so its length in pixels grows with the resolution: 2.8-9.2 px at "
+        "640 px wide, 0.7-2.3 px at 160",
+    )
     noise_sigma: Range = Field((0.0, 6.0), description="Gaussian sensor noise, grey levels")
     jpeg_prob: float = Field(0.3, ge=0.0, le=1.0, description="share re-encoded as JPEG")
     jpeg_quality: tuple[int, int] = Field((30, 90))
@@ -125,7 +130,7 @@ class DatasetConfig(BaseModel):
             "contrast",
             "gamma",
             "fog_visibility_m",
-            "blur_px",
+            "blur_deg",
             "noise_sigma",
             "jpeg_quality",
         ):
@@ -256,12 +261,27 @@ def _sky(rng: np.random.Generator, height: int, width: int) -> tuple[np.ndarray,
     return np.broadcast_to(column, (height, width, 3)), [int(v) for v in zenith]
 
 
-def _motion_kernel(length: int, angle_deg: float) -> np.ndarray:
-    kernel = np.zeros((length, length), dtype=np.float32)
-    c = (length - 1) / 2.0
+def _motion_kernel(length_px: float, angle_deg: float) -> np.ndarray:
+    """A straight streak ``length_px`` long (any length, not only whole pixels).
+
+    Points along the streak are splatted bilinearly, so a 1.4 px streak at 160x120 is
+    the same blur as a 5.6 px one at 640x480, not rounded to 1 or 2 px.
+    """
+    half = length_px / 2.0
+    size = 2 * math.ceil(half) + 3
+    kernel = np.zeros((size, size), dtype=np.float32)
+    c = (size - 1) / 2.0
     dx, dy = math.cos(math.radians(angle_deg)), math.sin(math.radians(angle_deg))
-    for s in np.linspace(-c, c, 2 * length):
-        kernel[int(np.rint(c + s * dy)), int(np.rint(c + s * dx))] = 1.0
+    points = max(8, math.ceil(8 * length_px))
+    for k in range(points):  # the midpoints of equal steps: the streak's exact centre
+        s = -half + (k + 0.5) * length_px / points
+        x, y = c + s * dx, c + s * dy
+        x0, y0 = math.floor(x), math.floor(y)
+        fx, fy = x - x0, y - y0
+        kernel[y0, x0] += (1 - fx) * (1 - fy)
+        kernel[y0, x0 + 1] += fx * (1 - fy)
+        kernel[y0 + 1, x0] += (1 - fx) * fy
+        kernel[y0 + 1, x0 + 1] += fx * fy
     return kernel / kernel.sum()
 
 
@@ -303,12 +323,12 @@ def _postprocess(
     )
 
     blur = bool(rng.random() < cfg.blur_prob)
-    length = _integer(rng, cfg.blur_px)
+    length = _uniform(rng, cfg.blur_deg) / cfg.hfov_deg * w
     angle = _uniform(rng, (0.0, 180.0))
     if blur:
         img = cv2.filter2D(img.astype(np.float32), -1, _motion_kernel(length, angle))
     meta["blur"] = blur
-    meta["blur_px"] = length if blur else 0
+    meta["blur_px"] = round(length, 2) if blur else 0.0
     meta["blur_angle_deg"] = round(angle, 1) if blur else None
 
     sigma = _uniform(rng, cfg.noise_sigma)

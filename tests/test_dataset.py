@@ -7,12 +7,14 @@ from pathlib import Path
 from typing import Any
 
 import cv2
+import numpy as np
 import pytest
 from pydantic import ValidationError
 
 from detector_service.dataset import (
     SPLITS,
     DatasetConfig,
+    _motion_kernel,
     generate,
     main,
     read_yolo_labels,
@@ -164,6 +166,38 @@ def test_conditions_vary(dataset: tuple[Path, dict[str, Any]]) -> None:
     assert max(distances) - min(distances) > 3.0
 
 
+def test_blur_is_an_angle_so_its_pixels_scale_with_the_width(
+    dataset: tuple[Path, dict[str, Any]],
+) -> None:
+    out, _ = dataset
+    lo, hi = DatasetConfig().blur_deg
+    hfov = DatasetConfig().hfov_deg
+    blurred = [r for r in all_records(out) if r["blur"]]
+    assert blurred
+    for r in blurred:
+        degrees = r["blur_px"] / r["width"] * hfov
+        assert lo - 0.01 <= degrees <= hi + 0.01, r
+
+
+@pytest.mark.parametrize(("length", "angle"), [(0.7, 0.0), (1.4, 30.0), (5.6, 30.0), (9.2, 135.0)])
+def test_motion_kernel_is_a_centred_streak_of_that_length(length: float, angle: float) -> None:
+    kernel = _motion_kernel(length, angle)
+    assert kernel.shape[0] == kernel.shape[1] and kernel.shape[0] % 2 == 1
+    assert kernel.sum() == pytest.approx(1.0)
+    c = (kernel.shape[0] - 1) / 2.0
+    ys, xs = np.mgrid[: kernel.shape[0], : kernel.shape[1]]
+    # the centroid stays on the centre pixel, so the blur does not move the label's centre
+    assert (kernel * xs).sum() == pytest.approx(c, abs=1e-5)
+    assert (kernel * ys).sum() == pytest.approx(c, abs=1e-5)
+    # spread along the streak: a uniform segment of length L has variance L^2 / 12 (plus
+    # the bilinear splat's own, at most 1/4 px^2); across it only the splat's
+    ux, uy = np.cos(np.radians(angle)), np.sin(np.radians(angle))
+    along = ((xs - c) * ux + (ys - c) * uy) ** 2
+    across = ((xs - c) * -uy + (ys - c) * ux) ** 2
+    assert length**2 / 12 - 0.02 <= (kernel * along).sum() <= length**2 / 12 + 0.25
+    assert (kernel * across).sum() <= 0.25
+
+
 def test_same_seed_same_labels_and_meta(
     dataset: tuple[Path, dict[str, Any]], tmp_path: Path
 ) -> None:
@@ -198,6 +232,8 @@ def test_bad_ranges_refused() -> None:
         DatasetConfig(resolutions=[(8, 8)])
     with pytest.raises(ValidationError):
         DatasetConfig(negative_fraction=1.5)
+    with pytest.raises(ValidationError):
+        DatasetConfig(blur_deg=(1.0, 0.5))
 
 
 def test_main_entry_point(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

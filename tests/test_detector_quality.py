@@ -32,11 +32,11 @@ CARD_MARGIN = 0.08
 rate's standard error is about 2.5 points)."""
 DETECTION_RATE_FLOOR = 0.7
 """Of the held-out frames (3-30 m, boxes 2-10 px tall, labelled with the drone's own
-pixels): the card says 80 %, below the issue's 99.5 % target, which these weights
+pixels): the card says 86 %, below the issue's 99.5 % target, which these weights
 miss; the README says why."""
 CHASE_DETECTION_FLOOR = 0.75
 """Of the frames of a real chase at 320x240, scored against the oracle's hull boxes
-(boxes ~5 px tall; 81-94 % measured on seeds 11-13)."""
+(boxes ~5 px tall; 77-86 % measured on seeds 11-13, 86 % on seed 11)."""
 
 
 @pytest.fixture(scope="module")
