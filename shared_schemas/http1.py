@@ -12,14 +12,16 @@ Errors are the socket's own (``OSError``: refused, reset, timed out), plus
 ``ConnectionClosed`` (a ``ConnectionResetError``) when a kept-alive socket turns out
 to have been closed before any answer came, and ``ProtocolError`` (an ``OSError``)
 for an answer that is not HTTP/1.x. ``shared_schemas.transport`` decides what to
-retry from those types.
+retry from those types. A send broken because the server stopped reading the body is
+not an error when the server answered first (a 413 for a body over its limit): that
+answer is returned, marked ``will_close``.
 """
 
 from __future__ import annotations
 
 import socket
 import ssl
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 MAX_HEAD_BYTES = 64 * 1024
 """Status line and headers of one answer; more is refused as a broken server."""
@@ -91,8 +93,26 @@ class Http1Connection:
         if self.sock is None:
             self.connect()
         assert self.sock is not None
-        self._send(self.sock, method, path, body, headers or {})
+        try:
+            self._send(self.sock, method, path, body, headers or {})
+        except (BrokenPipeError, ConnectionResetError):
+            # The server stopped reading in the middle of the body: it may have answered
+            # first (a 413 for a body over its limit goes out before the body is read),
+            # and that answer says more than the broken send. Without one, the send's
+            # error stands.
+            early = self._early_answer(self.sock, method)
+            if early is None:
+                raise
+            return early
         return self._read_response(self.sock, method)
+
+    def _early_answer(self, sock: socket.socket, method: str) -> Http1Response | None:
+        """The answer a server sent before it stopped reading, if it can still be read."""
+        try:
+            response = self._read_response(sock, method)
+        except OSError:
+            return None
+        return replace(response, will_close=True)  # the server has left the connection
 
     # ---- sending ----------------------------------------------------------------------
 

@@ -168,6 +168,53 @@ def test_a_large_body_arrives_whole() -> None:
     assert response.header("x-got") == str(len(body)) and seen[0].endswith(body)
 
 
+@contextmanager
+def answers_before_the_body(reply: bytes) -> Iterator[int]:
+    """A server that reads a request's head only, sends ``reply`` (nothing when empty)
+    and closes with the body unread, as one refusing a body over its limit does."""
+    listener = socket.create_server(("127.0.0.1", 0))
+    listener.settimeout(TIMEOUT_S)
+
+    def serve() -> None:
+        conn, _ = listener.accept()
+        conn.settimeout(TIMEOUT_S)
+        with conn:
+            head = b""
+            while b"\r\n\r\n" not in head:
+                head += conn.recv(65536)
+            if reply:
+                conn.sendall(reply)
+
+    thread = threading.Thread(target=serve, daemon=True)
+    thread.start()
+    try:
+        yield listener.getsockname()[1]
+    finally:
+        listener.close()
+        thread.join(timeout=TIMEOUT_S)
+
+
+def test_an_answer_sent_before_the_body_was_read_is_returned() -> None:
+    """The send breaks (the server closed with the body unread), yet its 413 came first:
+    the caller gets the 413, not a broken pipe."""
+    body = b'{"error":"too_large"}'
+    reply = b"HTTP/1.1 413 Payload Too Large\r\nContent-Length: %d\r\n\r\n%s" % (len(body), body)
+    with answers_before_the_body(reply) as port:
+        conn = Http1Connection("127.0.0.1", port, TIMEOUT_S)
+        response = conn.request("POST", "/v1/detect", memoryview(bytes(8 << 20)), {})
+        conn.close()
+    assert (response.status, response.body) == (413, body)
+    assert response.will_close  # the server has left: the next request needs a new socket
+
+
+def test_a_send_broken_without_an_answer_raises_the_send_error() -> None:
+    with answers_before_the_body(b"") as port:
+        conn = Http1Connection("127.0.0.1", port, TIMEOUT_S)
+        with pytest.raises((BrokenPipeError, ConnectionResetError)):
+            conn.request("POST", "/v1/detect", memoryview(bytes(8 << 20)), {})
+        conn.close()
+
+
 def test_a_closed_connection_before_any_answer_is_connection_closed() -> None:
     with scripted([lambda _request: None]) as (port, _, _):
         conn = Http1Connection("127.0.0.1", port, TIMEOUT_S)
