@@ -170,12 +170,12 @@ def test_blur_is_an_angle_so_its_pixels_scale_with_the_width(
     dataset: tuple[Path, dict[str, Any]],
 ) -> None:
     out, _ = dataset
-    lo, hi = DatasetConfig().blur_deg
-    hfov = DatasetConfig().hfov_deg
+    defaults = DatasetConfig()
+    lo, hi = defaults.blur_deg
     blurred = [r for r in all_records(out) if r["blur"]]
     assert blurred
     for r in blurred:
-        degrees = r["blur_px"] / r["width"] * hfov
+        degrees = r["blur_px"] / r["width"] * defaults.hfov_deg
         assert lo - 0.01 <= degrees <= hi + 0.01, r
 
 

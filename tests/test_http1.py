@@ -29,7 +29,7 @@ Answer = Callable[[bytes], bytes | None]
 """The raw request (head and body) → the bytes to send back; None closes at once."""
 
 
-def _read_request(conn: socket.socket, pending: bytearray) -> bytes | None:
+def _read_request(conn: socket.socket, pending: bytearray, head_only: bool) -> bytes | None:
     while b"\r\n\r\n" not in pending:
         data = conn.recv(65536)
         if not data:
@@ -37,6 +37,9 @@ def _read_request(conn: socket.socket, pending: bytearray) -> bytes | None:
         pending += data
     end = pending.index(b"\r\n\r\n") + 4
     head = bytes(pending[:end])
+    if head_only:
+        del pending[:end]
+        return head
     length = 0
     for line in head.split(b"\r\n"):
         if line.lower().startswith(b"content-length:"):
@@ -52,9 +55,13 @@ def _read_request(conn: socket.socket, pending: bytearray) -> bytes | None:
 
 
 @contextmanager
-def scripted(answers: list[Answer]) -> Iterator[tuple[int, list[bytes], list[int]]]:
+def scripted(
+    answers: list[Answer], head_only: bool = False
+) -> Iterator[tuple[int, list[bytes], list[int]]]:
     """A one-connection-at-a-time server answering requests with ``answers`` in turn;
     it closes the connection after an answer with ``Connection: close`` or HTTP/1.0.
+    ``head_only``: it reads a request's head only, answers, and closes with the body
+    unread, as a server refusing a body over its limit does.
 
     Yields (port, the requests it read, the number of connections it accepted).
     """
@@ -75,7 +82,7 @@ def scripted(answers: list[Answer]) -> Iterator[tuple[int, list[bytes], list[int
             pending = bytearray()
             with conn:
                 while todo:
-                    request = _read_request(conn, pending)
+                    request = _read_request(conn, pending, head_only)
                     if request is None:
                         break
                     seen.append(request)
@@ -83,6 +90,8 @@ def scripted(answers: list[Answer]) -> Iterator[tuple[int, list[bytes], list[int
                     if reply is None:
                         break
                     conn.sendall(reply)
+                    if head_only:
+                        break
                     if b"connection: close" in reply.lower() or reply.startswith(b"HTTP/1.0"):
                         break  # as a server that closes after its answer
 
@@ -168,38 +177,12 @@ def test_a_large_body_arrives_whole() -> None:
     assert response.header("x-got") == str(len(body)) and seen[0].endswith(body)
 
 
-@contextmanager
-def answers_before_the_body(reply: bytes) -> Iterator[int]:
-    """A server that reads a request's head only, sends ``reply`` (nothing when empty)
-    and closes with the body unread, as one refusing a body over its limit does."""
-    listener = socket.create_server(("127.0.0.1", 0))
-    listener.settimeout(TIMEOUT_S)
-
-    def serve() -> None:
-        conn, _ = listener.accept()
-        conn.settimeout(TIMEOUT_S)
-        with conn:
-            head = b""
-            while b"\r\n\r\n" not in head:
-                head += conn.recv(65536)
-            if reply:
-                conn.sendall(reply)
-
-    thread = threading.Thread(target=serve, daemon=True)
-    thread.start()
-    try:
-        yield listener.getsockname()[1]
-    finally:
-        listener.close()
-        thread.join(timeout=TIMEOUT_S)
-
-
 def test_an_answer_sent_before_the_body_was_read_is_returned() -> None:
     """The send breaks (the server closed with the body unread), yet its 413 came first:
     the caller gets the 413, not a broken pipe."""
     body = b'{"error":"too_large"}'
     reply = b"HTTP/1.1 413 Payload Too Large\r\nContent-Length: %d\r\n\r\n%s" % (len(body), body)
-    with answers_before_the_body(reply) as port:
+    with scripted([fixed(reply)], head_only=True) as (port, _, _):
         conn = Http1Connection("127.0.0.1", port, TIMEOUT_S)
         response = conn.request("POST", "/v1/detect", memoryview(bytes(8 << 20)), {})
         conn.close()
@@ -208,7 +191,7 @@ def test_an_answer_sent_before_the_body_was_read_is_returned() -> None:
 
 
 def test_a_send_broken_without_an_answer_raises_the_send_error() -> None:
-    with answers_before_the_body(b"") as port:
+    with scripted([lambda _request: None], head_only=True) as (port, _, _):
         conn = Http1Connection("127.0.0.1", port, TIMEOUT_S)
         with pytest.raises((BrokenPipeError, ConnectionResetError)):
             conn.request("POST", "/v1/detect", memoryview(bytes(8 << 20)), {})
