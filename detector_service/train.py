@@ -528,6 +528,10 @@ def train(config: TrainDetectorConfig) -> dict[str, Any]:
 def _load_init(model: CenterNet, path: Path) -> None:
     """``path``'s weights into ``model``; an edge head the file lacks keeps its init."""
     state = load_weights(path).state_dict()
+    own = model.state_dict()
+    resized = [k for k, v in state.items() if k in own and own[k].shape != v.shape]
+    if resized:  # another width (--channels): load_state_dict would raise a torch error
+        raise DetectorError(f"{path}: weights of other widths than the model ({resized[0]}, ...)")
     missing, unexpected = model.load_state_dict(state, strict=False)
     foreign = unexpected + [k for k in missing if not k.startswith("refine.")]
     if foreign:
@@ -809,16 +813,46 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="train only the edge head over the --init weights",
     )
+    parser.add_argument(
+        "--channels",
+        type=_channels,
+        default=None,
+        help="backbone widths at strides 2, 4, 8, 16, e.g. 8,16,64,128 "
+        "(default: as the --init weights, else the model's default)",
+    )
     parser.add_argument("--init", type=Path, default=None, help="fine-tune these weights")
     parser.add_argument("--eval-split", default="test", help="split evaluated after training")
 
 
-def _architecture(init: Path | None, refine_channels: int | None) -> DetectorConfig:
-    """The ``init`` weights' architecture (the default without), with the edge head asked for."""
+def _channels(text: str) -> tuple[int, int, int, int]:
+    """``--channels``: four comma-separated positive widths."""
+    try:
+        widths = tuple(int(v) for v in text.split(","))
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: expected four integers, e.g. 8,16,48,96"
+        ) from error
+    if len(widths) != 4 or min(widths) < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected four positive widths")
+    return widths[0], widths[1], widths[2], widths[3]
+
+
+def _architecture(
+    init: Path | None,
+    refine_channels: int | None,
+    channels: tuple[int, int, int, int] | None = None,
+) -> DetectorConfig:
+    """The ``init`` weights' architecture (the default without), with what was asked for.
+
+    A width that differs from ``init``'s is refused by the loading, not here.
+    """
     config = load_weights(init).config if init is not None else DetectorConfig()
-    if refine_channels is None:
-        return config
-    return config.model_copy(update={"refine_channels": refine_channels})
+    update: dict[str, Any] = {}
+    if refine_channels is not None:
+        update["refine_channels"] = refine_channels
+    if channels is not None:
+        update["channels"] = channels
+    return config.model_copy(update=update) if update else config
 
 
 def run(args: argparse.Namespace) -> int:
@@ -839,7 +873,7 @@ def run(args: argparse.Namespace) -> int:
         refine_weight=args.refine_weight,
         freeze_detector=args.freeze_detector,
         init=args.init,
-        model=_architecture(args.init, args.refine_channels),
+        model=_architecture(args.init, args.refine_channels, args.channels),
     )
     summary = train(config)
     summary.pop("step_losses")

@@ -15,6 +15,7 @@ from detector_service.model import (
     CenterNet,
     Detector,
     DetectorConfig,
+    DetectorError,
     ImageError,
     WeightsError,
     count_parameters,
@@ -32,6 +33,7 @@ from detector_service.train import (
     make_targets,
     train,
 )
+from detector_service.train import main as train_main
 from shared_schemas.config import OracleNoise
 
 
@@ -282,3 +284,27 @@ def test_batchnorm_folding_keeps_the_outputs() -> None:
     with torch.inference_mode():
         assert torch.allclose(model(images), folded(images), atol=1e-4)
     assert Detector(model).parameters == count_parameters(model)
+
+
+def test_train_cli_sets_the_backbone_widths(tiny_dataset: Path, tmp_path: Path) -> None:
+    out = tmp_path / "wide.pt"
+    common = ["--data", str(tiny_dataset), "--epochs", "1", "--max-steps", "1", "--batch", "4"]
+    assert train_main([*common, "--out", str(out), "--channels", "4,8,12,24"]) == 0
+    assert load_weights(out).config.channels == (4, 8, 12, 24)
+    with pytest.raises(SystemExit) as refused:
+        train_main([*common, "--out", str(tmp_path / "bad.pt"), "--channels", "8,16"])
+    assert refused.value.code == 2
+    # Fine-tuning at other widths than the init weights' is refused by name, not by torch.
+    with pytest.raises(DetectorError, match="other widths"):
+        train_main(
+            [
+                *common,
+                "--out",
+                str(tmp_path / "ft.pt"),
+                "--init",
+                str(out),
+                "--channels",
+                "8,16,48,96",
+            ]
+        )
+    assert not (tmp_path / "ft.pt").exists()
