@@ -74,7 +74,7 @@ policy: venv
 
 # Generate the detector's data, train the shipped detector weights and write their model
 # card with the measured oracle noise (about 26 + 49 + 2 min on 2 cores).
-DETECTOR_DATA_CMD := chaser detector dataset --out data/detector --train 15000 --val 600 --test 2000 --seed 0
+DETECTOR_DATA_CMD := chaser detector dataset --out data/detector --train 15000 --val 2400 --test 2000 --seed 0 --texture-prob 0
 DETECTOR_TRAIN_CMD := chaser detector train --data data/detector --out detector_service/weights/detector.pt --epochs 20 --batch 32 --lr 3e-3 --seed 0 --threads 2 --max-minutes 80 --eval-split val --regress-area neighbourhood --min-radius 1 --iou-weight 1 --negative-weight 3
 detector: venv
 	$(BIN)/$(DETECTOR_DATA_CMD)

@@ -13,10 +13,11 @@ keeps both (``box_px`` the label, ``hull_box_px`` the oracle's); ``label="hull"`
 writes hull labels instead.
 
 The scene and the image are randomised the way a deployment varies: intruder
-distance and pose, chaser attitude, ground and building colours, random box
-buildings, sun direction and colour, sky gradient, night-like exposure,
-distance-dependent haze, motion blur, sensor noise, JPEG artefacts, several
-resolutions, and frames with no intruder (negatives).
+distance and pose, chaser attitude, ground and building colours, ground and façade
+textures (``detector_service.textures``), random box buildings, sun direction and
+colour, sky gradient, night-like exposure, distance-dependent haze, motion blur,
+sensor noise, JPEG artefacts, several resolutions, and frames with no intruder
+(negatives).
 
 Output is the standard YOLO layout, so YOLOv5/YOLOv8 can train on it too::
 
@@ -37,6 +38,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import tempfile
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -47,6 +49,7 @@ import numpy as np
 import pybullet as p
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from detector_service.textures import TextureBank, TextureConfig
 from shared_schemas.config import CameraConfig, EnvConfig, SpawnConfig
 from sim_server.camera import FAR_M, NEAR_M, PixelBox, pixel_box
 from sim_server.env import ChaseEnv
@@ -95,6 +98,15 @@ class DatasetConfig(BaseModel):
     )
     altitude_m: Range = Field((6.0, 40.0), description="chaser spawn altitude")
     buildings: tuple[int, int] = Field((0, 12), description="random box buildings (inclusive)")
+    texture_prob: float = Field(
+        0.5,
+        ge=0.0,
+        le=1.0,
+        description="share of episodes with textured ground and façades "
+        "(detector_service.textures); drawn from each episode's own seed, so the rest of "
+        "the data does not depend on it",
+    )
+    textures: TextureConfig = Field(default_factory=TextureConfig)
     action_scale: float = Field(
         0.4, ge=0.0, le=1.0, description="random actions are uniform in [-s, s]^4"
     )
@@ -351,8 +363,16 @@ def _postprocess(
 # ---- episodes ------------------------------------------------------------------------------
 
 
-def _new_episode(env: ChaseEnv, rng: np.random.Generator, cfg: DatasetConfig) -> dict[str, Any]:
-    """Reset ``env`` with a random spawn distance, altitude, buildings and colours."""
+TEXTURE_STREAM = 1
+"""An episode's textures draw from ``[episode_seed, TEXTURE_STREAM]``, not from the split's
+stream: the same episodes, and so the same frames, with textures on or off."""
+
+
+def _new_episode(
+    env: ChaseEnv, rng: np.random.Generator, cfg: DatasetConfig, bank: TextureBank | None
+) -> dict[str, Any]:
+    """Reset ``env`` with a random spawn distance, altitude, buildings, colours and
+    (in ``cfg.texture_prob`` of the episodes, from ``bank``) textures."""
     distance = _uniform(rng, cfg.distance_m)
     altitude = _uniform(rng, cfg.altitude_m)
     buildings = _integer(rng, cfg.buildings)
@@ -369,16 +389,26 @@ def _new_episode(env: ChaseEnv, rng: np.random.Generator, cfg: DatasetConfig) ->
     c = env.world.client
     ground = [_uniform(rng, r) for r in ((0.2, 0.6), (0.25, 0.6), (0.15, 0.5))]
     p.changeVisualShape(env.world.ground, -1, rgbaColor=[*ground, 1.0], physicsClientId=c)
+    walls: list[tuple[float, float, float]] = []
     for body in env.world.buildings:
         tone = _uniform(rng, (0.3, 0.85))
         tint = rng.uniform(-0.08, 0.08, 3)
-        rgba = [float(np.clip(tone + t, 0.0, 1.0)) for t in tint] + [1.0]
-        p.changeVisualShape(body, -1, rgbaColor=rgba, physicsClientId=c)
+        r, g, b = (float(np.clip(tone + t, 0.0, 1.0)) for t in tint)
+        walls.append((r, g, b))
+        p.changeVisualShape(body, -1, rgbaColor=[r, g, b, 1.0], physicsClientId=c)
+    texture_rng = np.random.default_rng([seed, TEXTURE_STREAM])
+    textured = bank is not None and bool(texture_rng.random() < cfg.texture_prob)
+    textures: dict[str, Any] = {}
+    if textured:
+        assert bank is not None
+        textures = bank.texture_world(env, texture_rng, (ground[0], ground[1], ground[2]), walls)
     return {
         "episode_seed": seed,
         "spawn_distance_m": round(distance, 2),
         "buildings": buildings,
         "ground_rgb": [int(v * 255) for v in ground],
+        "textured": textured,
+        **textures,
     }
 
 
@@ -415,6 +445,7 @@ def _generate_split(
     rng: np.random.Generator,
     envs: dict[tuple[int, int], ChaseEnv],
     cfg: DatasetConfig,
+    bank: TextureBank | None,
 ) -> dict[str, int]:
     out = cfg.out
     images, labels = out / "images" / split, out / "labels" / split
@@ -430,7 +461,7 @@ def _generate_split(
         while written < count:
             res = resolutions[int(rng.integers(len(resolutions)))]
             env = envs[res]
-            episode = _new_episode(env, rng, cfg)
+            episode = _new_episode(env, rng, cfg, bank)
             for _ in range(cfg.frames_per_episode):
                 if written >= count:
                     break
@@ -511,13 +542,19 @@ def generate(config: DatasetConfig) -> dict[str, Any]:
     envs = _make_envs(config)
     start = time.perf_counter()
     splits: dict[str, dict[str, int]] = {}
+    scratch = tempfile.TemporaryDirectory(prefix="chaser-textures-")
     try:
+        bank = None
+        if config.texture_prob > 0.0:  # its own stream, after the splits' 0, 1, 2
+            bank_rng = np.random.default_rng([config.seed, len(SPLITS)])
+            bank = TextureBank(Path(scratch.name), bank_rng, config.textures)
         for index, (split, count) in enumerate(config.counts().items()):
             rng = np.random.default_rng([config.seed, index])
-            splits[split] = _generate_split(split, count, rng, envs, config)
+            splits[split] = _generate_split(split, count, rng, envs, config, bank)
     finally:
         for env in envs.values():
             env.close()
+        scratch.cleanup()
     elapsed = time.perf_counter() - start
     (config.out / "data.yaml").write_text(data_yaml(config.out))
     total = sum(s["images"] for s in splits.values())
@@ -549,6 +586,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--negative-fraction", type=float, default=0.1)
     parser.add_argument(
+        "--texture-prob",
+        type=float,
+        default=DatasetConfig.model_fields["texture_prob"].default,
+        help="share of episodes with textured ground and buildings",
+    )
+    parser.add_argument(
         "--label",
         choices=("pixels", "hull"),
         default="pixels",
@@ -565,6 +608,7 @@ def run(args: argparse.Namespace) -> int:
         seed=args.seed,
         resolutions=[_resolution(r) for r in args.resolutions.split(",") if r],
         negative_fraction=args.negative_fraction,
+        texture_prob=args.texture_prob,
         label=args.label,
     )
     print(json.dumps(generate(config), indent=2))

@@ -710,7 +710,8 @@ def evaluate(
     * ``by_box_size`` (the true box's longer side: under 4, 4-8, 8-16, 16+ px),
       ``by_contrast`` (``box_contrast`` of the first true box: under 3, 3-10, 10+ sd),
       ``by_distance`` (0-10, 10-20, 20+ m) and ``by_condition`` (fog / clear,
-      night / day) and ``by_resolution`` (WxH), each with the same keys;
+      night / day, textured / plain ground and walls) and ``by_resolution`` (WxH),
+      each with the same keys;
       ``negative_false_alarm_rate`` is the share of empty frames with any box;
     * ``vs_hull``: the same scores against the oracle's hull boxes (``hull_box_px`` in
       the meta) instead of the labels, overall and by resolution: what the sim's
@@ -725,7 +726,9 @@ def evaluate(
     by_distance = {name: _Tally() for name, _, _ in DISTANCE_BUCKETS}
     by_box_size = {name: _Tally() for name, _, _ in SIZE_BUCKETS}
     by_contrast = {name: _Tally() for name, _, _ in CONTRAST_BUCKETS}
-    by_condition = {name: _Tally() for name in ("fog", "clear", "night", "day")}
+    by_condition = {
+        name: _Tally() for name in ("fog", "clear", "night", "day", "textured", "plain")
+    }
     by_resolution: dict[str, _Tally] = {}
     hull_overall = _Tally()
     hull_by_resolution: dict[str, _Tally] = {}
@@ -749,6 +752,7 @@ def evaluate(
             by_contrast[contrast_bucket].add(truths, dets)
         by_condition["fog" if record.get("fog") else "clear"].add(truths, dets)
         by_condition["night" if record.get("night") else "day"].add(truths, dets)
+        by_condition["textured" if record.get("textured") else "plain"].add(truths, dets)
         size = f"{record['width']}x{record['height']}"
         by_resolution.setdefault(size, _Tally()).add(truths, dets)
         hull = record.get("hull_box_px")

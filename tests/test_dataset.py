@@ -225,6 +225,32 @@ def test_splits_use_distinct_episodes(dataset: tuple[Path, dict[str, Any]]) -> N
     assert not seeds["train"] & seeds["val"]
 
 
+def test_textures_change_the_images_and_nothing_else(tmp_path: Path) -> None:
+    # Textures draw from each episode's own seed: the same episodes with them or without.
+    outs = {}
+    for prob in (0.0, 1.0):
+        out = outs[prob] = tmp_path / f"textures{prob}"
+        base = small_config(out).model_copy(update={"train": 0, "test": 0, "val": 8})
+        generate(base.model_copy(update={"texture_prob": prob}))
+    plain, textured = records(outs[0.0], "val"), records(outs[1.0], "val")
+    assert [r["textured"] for r in plain] == [False] * 8
+    assert [r["textured"] for r in textured] == [True] * 8
+    assert all(r["texture_tile_m"] > 0 for r in textured)
+    drop = {"textured", "texture_ground", "texture_tile_m", "texture_facades"}
+    assert [{k: v for k, v in r.items() if k not in drop} for r in textured] == [
+        {k: v for k, v in r.items() if k not in drop} for r in plain
+    ]
+    for r in plain:
+        assert label_of(outs[0.0], r).read_text() == label_of(outs[1.0], r).read_text()
+    changed = sum(
+        not np.array_equal(
+            cv2.imread(str(outs[0.0] / r["image"])), cv2.imread(str(outs[1.0] / r["image"]))
+        )
+        for r in plain
+    )
+    assert changed == 8
+
+
 def test_bad_ranges_refused() -> None:
     with pytest.raises(ValidationError):
         DatasetConfig(distance_m=(30.0, 10.0))
@@ -234,6 +260,8 @@ def test_bad_ranges_refused() -> None:
         DatasetConfig(negative_fraction=1.5)
     with pytest.raises(ValidationError):
         DatasetConfig(blur_deg=(1.0, 0.5))
+    with pytest.raises(ValidationError, match="texture_prob"):
+        DatasetConfig(texture_prob=1.5)
 
 
 def test_main_entry_point(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -31,6 +31,7 @@ from detector_service.train import (
     detection_loss,
     evaluate,
     make_targets,
+    read_meta,
     train,
 )
 from detector_service.train import main as train_main
@@ -210,7 +211,10 @@ def test_tiny_training_and_evaluation(tiny_dataset: Path, tmp_path: Path) -> Non
     assert report["visible_frames"] == 4
     assert report["detection_rate"] is not None
     assert set(report["by_distance"]) == {"0-10m", "10-20m", "20m+"}
-    assert set(report["by_condition"]) == {"fog", "clear", "night", "day"}
+    assert set(report["by_condition"]) == {"fog", "clear", "night", "day", "textured", "plain"}
+    textured = sum(bool(r["textured"]) for r in read_meta(tiny_dataset, "test"))
+    assert report["by_condition"]["textured"]["frames"] == textured
+    assert report["by_condition"]["plain"]["frames"] == 4 - textured
     assert sum(v["frames"] for v in report["by_distance"].values()) == 4
     assert set(report["by_box_size"]) == {"<4px", "4-8px", "8-16px", "16px+"}
     assert sum(v["visible_frames"] for v in report["by_box_size"].values()) == 4
