@@ -7,6 +7,8 @@ Prints one JSON object:
 * ``with_a_drone``: one rendered 160x120 sim frame with the intruder in view (noise
   frames hold no box, so the edge head never runs on them), with the edge head on and
   off, in alternating rounds: what the edge head costs per frame;
+* ``against`` (with ``--against FILE``): a second weights file beside the first at
+  160x120, in alternating rounds: what another architecture costs per frame;
 * ``http``: the round trip through ``DetectorClient`` to a real loopback
   ``chaser detector serve`` (1 worker, 1 torch thread), raw RGB and PNG (client-side
   PNG encoding reported apart), the batch endpoint per frame, and the service's own
@@ -20,7 +22,7 @@ compare across machines (these machines are noisy). The weights are ``--weights`
 if given, else the shipped file if present, else a seeded fresh ``CenterNet``
 (latency does not depend on the weights' values, only on the architecture).
 
-    python bench/detector.py [--weights FILE] [--budget 2.0]
+    python bench/detector.py [--weights FILE] [--against FILE] [--budget 2.0]
 """
 
 from __future__ import annotations
@@ -33,7 +35,7 @@ import platform
 import statistics
 import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -139,15 +141,25 @@ def drone_frame(width: int = 160, height: int = 120) -> np.ndarray:
         env.close()
 
 
-def with_a_drone(model: CenterNet, budget_s: float, rounds: int = 3) -> dict[str, Any]:
+def alternating(
+    calls: Mapping[str, Callable[[], object]], budget_s: float, rounds: int = 3, per: int = 1
+) -> dict[str, list[float]]:
+    """Median ms per frame of each call in each of ``rounds`` rounds, the calls taking
+    turns: a machine that slows down mid-run slows them all, so their ratio holds."""
+    medians: dict[str, list[float]] = {name: [] for name in calls}
+    for _ in range(rounds):
+        for name, call in calls.items():
+            medians[name].append(summary(timed(call, budget_s / rounds), per)["median_ms"])
+    return medians
+
+
+def with_a_drone(model: CenterNet, budget_s: float) -> dict[str, Any]:
     """Batch-1 ms on a 160x120 frame holding the drone, edge head on against off."""
     frame = drone_frame()
     detectors = {"edge_head": Detector(model), "no_edge_head": Detector(model, refine=False)}
-    medians: dict[str, list[float]] = {name: [] for name in detectors}
-    for _ in range(rounds):
-        for name, detector in detectors.items():
-            times = timed(functools.partial(detector.detect, frame), budget_s / rounds)
-            medians[name].append(summary(times)["median_ms"])
+    medians = alternating(
+        {name: functools.partial(d.detect, frame) for name, d in detectors.items()}, budget_s
+    )
     on, off = statistics.median(medians["edge_head"]), statistics.median(medians["no_edge_head"])
     return {
         "has_edge_head": model.refine is not None,
@@ -157,6 +169,30 @@ def with_a_drone(model: CenterNet, budget_s: float, rounds: int = 3) -> dict[str
         "rounds_ms": medians,
         "edge_head_cost_ms": round(on - off, 3),
     }
+
+
+def against(model: CenterNet, other: CenterNet, budget_s: float) -> dict[str, Any]:
+    """160x120 ms per frame of two weights files (``--against``), taking turns: batch 1
+    and 16 on noise frames, and batch 1 on the frame holding the drone."""
+    out: dict[str, Any] = {}
+    detectors = {"weights": Detector(model), "against": Detector(other)}
+    drone = drone_frame()
+    cases = {
+        "batch1": (frames(160, 120, 1), 1),
+        "batch16": (frames(160, 120, 16), 16),
+        "with_a_drone": ([drone], 1),
+    }
+    for case, (images, per) in cases.items():
+        calls = {name: functools.partial(d.detect_batch, images) for name, d in detectors.items()}
+        medians = alternating(calls, budget_s, per=per)
+        mine, theirs = statistics.median(medians["weights"]), statistics.median(medians["against"])
+        out[f"160x120_{case}"] = {
+            "weights_median_ms": round(mine, 3),
+            "against_median_ms": round(theirs, 3),
+            "against_to_weights": round(theirs / mine, 3),
+            "rounds_ms": medians,
+        }
+    return out
 
 
 def vision_loop(url: str, steps: int) -> dict[str, Any]:
@@ -217,6 +253,9 @@ def load_or_make(weights: Path | None, scratch: Path) -> tuple[Path, str]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--weights", type=Path, default=None)
+    parser.add_argument(
+        "--against", type=Path, default=None, help="a second weights file timed beside them"
+    )
     parser.add_argument("--budget", type=float, default=2.0, help="seconds per measurement")
     parser.add_argument("--vision-steps", type=int, default=300, help="env steps per mode")
     args = parser.parse_args()
@@ -227,6 +266,7 @@ def main() -> None:
         detector = Detector(model)
         local = in_process(detector, args.budget)
         drone = with_a_drone(model, args.budget)
+        compared = against(model, load_weights(args.against), args.budget) if args.against else None
         with LocalDetectorServer(path) as url:
             http = over_http(url, args.budget)
             vision = vision_loop(url, args.vision_steps)
@@ -260,6 +300,8 @@ def main() -> None:
         "meets_target_160x120": max(small, drone["edge_head_median_ms"]) <= TARGET_160_MS,
         "vision_loop": vision,
     }
+    if compared is not None:
+        report["against"] = {"weights": str(args.against), **compared}
     print(json.dumps(report, indent=2))
 
 
