@@ -47,7 +47,12 @@ def card() -> dict:
 @pytest.fixture(scope="module")
 def fresh_frames(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("fresh") / "data"
-    generate(DatasetConfig(out=out, seed=FRESH_SEED, train=0, val=0, test=FRESH_FRAMES))
+    # Drawn as the card's split is (make detector's --texture-prob 0): the shipped
+    # weights were trained before the textures, which cost them 21 points (README).
+    config = DatasetConfig(
+        out=out, seed=FRESH_SEED, train=0, val=0, test=FRESH_FRAMES, texture_prob=0.0
+    )
+    generate(config)
     return out
 
 
