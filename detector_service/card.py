@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from detector_service.dataset import CONFIG_FILE, DatasetConfig
 from detector_service.model import (
     CenterNet,
     Detector,
@@ -174,6 +175,7 @@ def make_card(
         "run": extra.get("run") or run_summary,
         "init": extra.get("init"),
         "data": str(data),
+        "dataset": _dataset_config(data),
         "threshold": model.config.threshold,
         "threshold_sweep_val": sweep,
         "test": evaluation,
@@ -181,6 +183,17 @@ def make_card(
         "latency_ms_one_thread": latency_ms(Detector(model), frames=frames),
         "oracle_noise": oracle_noise(evaluation).model_dump(mode="json"),
     }
+
+
+def _dataset_config(data: Path) -> dict[str, Any] | None:
+    """The ``DatasetConfig`` ``data`` was generated with (None for data made before
+    datasets recorded it)."""
+    path = data / CONFIG_FILE
+    return (
+        DatasetConfig.model_validate_json(path.read_text()).model_dump(mode="json")
+        if path.is_file()
+        else None
+    )
 
 
 def _without_edge_head(

@@ -25,6 +25,7 @@ Output is the standard YOLO layout, so YOLOv5/YOLOv8 can train on it too::
     OUT/labels/{train,val,test}/NNNNNN.txt   # "0 xc yc w h" normalised, empty = negative
     OUT/meta/{train,val,test}.jsonl          # the conditions of each image
     OUT/data.yaml
+    OUT/dataset.json                         # the DatasetConfig it was generated with
 
 Each split draws from its own seed stream (``[seed, split]``), so the test split
 never shares an episode with training. The same config gives the same labels and
@@ -55,6 +56,9 @@ from sim_server.camera import FAR_M, NEAR_M, PixelBox, pixel_box
 from sim_server.env import ChaseEnv
 
 SPLITS = ("train", "val", "test")
+CONFIG_FILE = "dataset.json"
+"""The ``DatasetConfig`` a dataset was generated with, written beside ``data.yaml``: the
+model card keeps it, so fresh frames can be drawn the way the card's were."""
 CLASS_NAMES = ("drone",)
 HIDDEN_Z_M = -100.0
 """Where a negative frame parks the intruder: under the ground, out of every view."""
@@ -557,6 +561,7 @@ def generate(config: DatasetConfig) -> dict[str, Any]:
         scratch.cleanup()
     elapsed = time.perf_counter() - start
     (config.out / "data.yaml").write_text(data_yaml(config.out))
+    (config.out / CONFIG_FILE).write_text(config.model_dump_json(indent=2) + "\n")
     total = sum(s["images"] for s in splits.values())
     return {
         "out": str(config.out),

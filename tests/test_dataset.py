@@ -12,6 +12,7 @@ import pytest
 from pydantic import ValidationError
 
 from detector_service.dataset import (
+    CONFIG_FILE,
     SPLITS,
     DatasetConfig,
     _motion_kernel,
@@ -73,6 +74,9 @@ def test_layout_and_data_yaml(dataset: tuple[Path, dict[str, Any]]) -> None:
         assert f"{split}: images/{split}\n" in text
     assert "nc: 1\n" in text
     assert "names: ['drone']\n" in text
+    # The config it was made with, read back whole (what the model card keeps).
+    written = DatasetConfig.model_validate_json((out / CONFIG_FILE).read_text())
+    assert written == small_config(out)
 
 
 def test_labels_round_trip_to_oracle_boxes(dataset: tuple[Path, dict[str, Any]]) -> None:

@@ -45,14 +45,12 @@ def card() -> dict:
 
 
 @pytest.fixture(scope="module")
-def fresh_frames(tmp_path_factory: pytest.TempPathFactory) -> Path:
+def fresh_frames(tmp_path_factory: pytest.TempPathFactory, card: dict) -> Path:
     out = tmp_path_factory.mktemp("fresh") / "data"
-    # Drawn as the card's split is (make detector's --texture-prob 0): the shipped
-    # weights were trained before the textures, which cost them 21 points (README).
-    config = DatasetConfig(
-        out=out, seed=FRESH_SEED, train=0, val=0, test=FRESH_FRAMES, texture_prob=0.0
-    )
-    generate(config)
+    # Drawn the way the card's split was (its dataset config: for the shipped weights,
+    # no textures), from a seed of their own.
+    fresh = {"out": out, "seed": FRESH_SEED, "train": 0, "val": 0, "test": FRESH_FRAMES}
+    generate(DatasetConfig.model_validate({**card["dataset"], **fresh}))
     return out
 
 
@@ -63,6 +61,7 @@ def test_shipped_weights_are_small_and_match_their_card(card: dict) -> None:
     assert card["bytes"] == SHIPPED_WEIGHTS.stat().st_size
     assert "chaser detector train" in card["command"]
     assert card["test"]["visible_frames"] >= 1000
+    assert card["dataset"]["test"] == card["test"]["frames"]  # the data it was scored on
 
 
 def test_detection_rate_on_fresh_frames(fresh_frames: Path, card: dict) -> None:

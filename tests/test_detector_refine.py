@@ -223,6 +223,7 @@ def test_second_stage_trains_only_the_edge_head(small_drones: Path, tmp_path: Pa
 
     card = make_card(out, small_drones, "two stages")
     assert card["init"] == stage_one  # the card tells both stages
+    assert card["dataset"]["test"] == card["test"]["frames"]  # the data's own config
     assert card["train"]["freeze_detector"] is True
     assert set(card["test_without_edge_head"]) >= {"detection_rate", "mean_iou", "by_resolution"}
     assert set(card["latency_ms_one_thread_without_edge_head"]) == set(
