@@ -47,7 +47,8 @@ QUAD_HEIGHT_M = 0.05
 
 
 class TextureConfig(BaseModel):
-    """How widely the textures vary; every range is drawn uniformly per episode."""
+    """How widely the textures vary: each range is drawn uniformly, once per texture of
+    the bank, except ``tile_m``, drawn per episode."""
 
     model_config = ConfigDict(extra="forbid")
 
