@@ -148,20 +148,21 @@ def _tint(rgb: tuple[float, float, float]) -> list[float]:
 
 
 class TextureBank:
-    """Neutral ground and façade textures, drawn once and written to ``folder``."""
+    """``count`` neutral ground and ``count`` façade textures, drawn once and written to
+    ``folder``, the files PyBullet loads them from after every reset."""
 
     def __init__(
-        self, folder: Path, rng: np.random.Generator, cfg: TextureConfig, size: int = 32
+        self, folder: Path, rng: np.random.Generator, cfg: TextureConfig, count: int = 32
     ) -> None:
         self.cfg = cfg
         folder.mkdir(parents=True, exist_ok=True)
         self.grounds = [
             self._write(folder / f"ground{i:03d}.png", ground_texture(rng, cfg))
-            for i in range(size)
+            for i in range(count)
         ]
         self.facades = [
             self._write(folder / f"facade{i:03d}.png", facade_texture(rng, cfg))
-            for i in range(size)
+            for i in range(count)
         ]
 
     @staticmethod

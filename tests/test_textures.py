@@ -82,7 +82,7 @@ def ground_pixels(frame: np.ndarray) -> np.ndarray:
 
 def test_bank_textures_render_tinted_and_again_after_a_reset(tmp_path: Path) -> None:
     env = ChaseEnv(EnvConfig(camera=CameraConfig(width=160, height=120), seed=0, buildings=0))
-    bank = TextureBank(tmp_path, np.random.default_rng(0), TextureConfig(), size=2)
+    bank = TextureBank(tmp_path, np.random.default_rng(0), TextureConfig(), count=2)
     try:
         env.reset(seed=5)
         plain = env.frame()
