@@ -400,18 +400,16 @@ def _new_episode(
         r, g, b = (float(np.clip(tone + t, 0.0, 1.0)) for t in tint)
         walls.append((r, g, b))
         p.changeVisualShape(body, -1, rgbaColor=[r, g, b, 1.0], physicsClientId=c)
-    texture_rng = np.random.default_rng([seed, TEXTURE_STREAM])
-    textured = bank is not None and bool(texture_rng.random() < cfg.texture_prob)
     textures: dict[str, Any] = {}
-    if textured:
-        assert bank is not None
+    texture_rng = np.random.default_rng([seed, TEXTURE_STREAM])
+    if bank is not None and texture_rng.random() < cfg.texture_prob:
         textures = bank.texture_world(env, texture_rng, (ground[0], ground[1], ground[2]), walls)
     return {
         "episode_seed": seed,
         "spawn_distance_m": round(distance, 2),
         "buildings": buildings,
         "ground_rgb": [int(v * 255) for v in ground],
-        "textured": textured,
+        "textured": bool(textures),
         **textures,
     }
 
@@ -546,10 +544,12 @@ def generate(config: DatasetConfig) -> dict[str, Any]:
     envs = _make_envs(config)
     start = time.perf_counter()
     splits: dict[str, dict[str, int]] = {}
-    scratch = tempfile.TemporaryDirectory(prefix="chaser-textures-")
+    scratch = (
+        tempfile.TemporaryDirectory(prefix="chaser-textures-") if config.texture_prob else None
+    )
     try:
         bank = None
-        if config.texture_prob > 0.0:  # its own stream, after the splits' 0, 1, 2
+        if scratch is not None:  # its own stream, after the splits' 0, 1, 2
             bank_rng = np.random.default_rng([config.seed, len(SPLITS)])
             bank = TextureBank(Path(scratch.name), bank_rng, config.textures)
         for index, (split, count) in enumerate(config.counts().items()):
@@ -558,7 +558,8 @@ def generate(config: DatasetConfig) -> dict[str, Any]:
     finally:
         for env in envs.values():
             env.close()
-        scratch.cleanup()
+        if scratch is not None:
+            scratch.cleanup()
     elapsed = time.perf_counter() - start
     (config.out / "data.yaml").write_text(data_yaml(config.out))
     (config.out / CONFIG_FILE).write_text(config.model_dump_json(indent=2) + "\n")
