@@ -203,9 +203,13 @@ def test_message_interval_sets_the_rate(udp: tuple[Ground, MavlinkVehicle]) -> N
     ground.until(lambda: ground.latest("GLOBAL_POSITION_INT"))
     ground.seen.clear()
     ground.stream(3.0, lambda: None)
+    # Judged on the vehicle's clock, not on what one drain happened to catch: a ground
+    # station that lagged behind on a loaded machine also reads a backlog sent earlier.
     stamps = [x.time_boot_ms for x in ground.seen if x.get_type() == "GLOBAL_POSITION_INT"]
     gaps = sorted(b - a for a, b in itertools.pairwise(stamps))
-    assert 13 <= len(stamps) <= 17 and gaps[len(gaps) // 2] == 200, (len(stamps), gaps)
+    span_ms = stamps[-1] - stamps[0]
+    assert span_ms >= 2600 and gaps[len(gaps) // 2] == 200, (span_ms, gaps)
+    assert abs((len(stamps) - 1) - span_ms / 200) <= 1, (len(stamps), span_ms)  # none extra
     assert ground.command(m.MAV_CMD_SET_MESSAGE_INTERVAL, 33, -1) == ACCEPTED  # off
     ground.seen.clear()
     ground.stream(1.0, lambda: None)
