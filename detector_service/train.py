@@ -23,7 +23,7 @@ import json
 import math
 import sys
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any, Literal
 
@@ -47,6 +47,7 @@ from detector_service.model import (
     weights_extra,
 )
 from detector_service.refine import Box, WindowSampler, projection_loss
+from detector_service.schedule import FIT_EVERY_STEPS, OneCycle, fit_to_time
 
 RegressArea = Literal["centre", "neighbourhood"]
 DISTANCE_BUCKETS: tuple[tuple[str, float, float], ...] = (
@@ -89,7 +90,12 @@ class TrainDetectorConfig(BaseModel):
     weight_decay: float = Field(1e-4, ge=0.0)
     seed: int = Field(0, ge=0)
     threads: int = Field(2, ge=1, description="torch intra-op threads")
-    max_minutes: float = Field(50.0, gt=0.0, description="stop (and save) after this long")
+    max_minutes: float = Field(
+        50.0,
+        gt=0.0,
+        description="time limit: the learning-rate cycle is shortened to end by it at the "
+        "speed measured so far (a run that fits keeps its planned steps)",
+    )
     max_steps: int | None = Field(None, ge=1, description="stop after this many steps")
     size_weight: float = Field(1.0, ge=0.0, description="L1 weight of the log-size loss")
     offset_weight: float = Field(1.0, ge=0.0, description="L1 weight of the offset loss")
@@ -416,8 +422,13 @@ class ResolutionBatchSampler(Sampler[list[int]]):
 # ---- training -----------------------------------------------------------------------------
 
 
-def train(config: TrainDetectorConfig) -> dict[str, Any]:
-    """Train, save the weights atomically to ``config.out``, and return a summary."""
+def train(
+    config: TrainDetectorConfig, clock: Callable[[], float] = time.perf_counter
+) -> dict[str, Any]:
+    """Train, save the weights atomically to ``config.out``, and return a summary.
+
+    ``clock`` measures the time limit; a test passes a fake one to make it exact.
+    """
     torch.manual_seed(config.seed)
     torch.set_num_threads(config.threads)
     if config.freeze_detector and (config.init is None or not config.model.refine_channels):
@@ -452,18 +463,15 @@ def train(config: TrainDetectorConfig) -> dict[str, Any]:
         raise DatasetError(f"{config.data}: the train split is empty")
     sampler = ResolutionBatchSampler(dataset, config.batch, seed=config.seed)
     loader = DataLoader(dataset, batch_sampler=sampler, num_workers=0)
-    total_steps = config.epochs * len(sampler)
-    if config.max_steps is not None:
-        total_steps = min(total_steps, config.max_steps)
+    epoch_steps = config.epochs * len(sampler)
+    planned = epoch_steps if config.max_steps is None else min(epoch_steps, config.max_steps)
     trained = model.refine if config.freeze_detector and model.refine is not None else model
     optimiser = torch.optim.AdamW(
         trained.parameters(), lr=config.lr, weight_decay=config.weight_decay
     )
-    scheduler = torch.optim.lr_scheduler.OneCycleLR(
-        optimiser, max_lr=config.lr, total_steps=max(total_steps, 2), pct_start=0.1
-    )
-    start = time.perf_counter()
-    deadline = start + config.max_minutes * 60.0
+    schedule = OneCycle(optimiser, config.lr, max(planned, 2))
+    budget_s = config.max_minutes * 60.0
+    start = clock()
     steps = images = 0
     epoch_losses: list[float] = []
     step_losses: list[float] = []
@@ -477,22 +485,21 @@ def train(config: TrainDetectorConfig) -> dict[str, Any]:
             optimiser.zero_grad(set_to_none=True)
             losses["loss"].backward()
             optimiser.step()
-            if steps < total_steps - 1:
-                scheduler.step()
             value = float(losses["loss"].detach())
             step_losses.append(value)
             running += value
             batches += 1
             steps += 1
             images += int(batch["image"].shape[0])
-            if steps >= total_steps:
-                stopped = "max_steps"
+            elapsed = clock() - start
+            if steps % FIT_EVERY_STEPS == 0:  # a slow machine ends the cycle early
+                schedule.shorten(fit_to_time(steps, elapsed, budget_s) or planned)
+            if steps >= min(planned, schedule.total_steps) or elapsed > budget_s:
+                stopped = _stop_reason(steps, epoch_steps, planned)
                 break
-            if time.perf_counter() > deadline:
-                stopped = "max_minutes"
-                break
+            schedule.set(steps)
         epoch_losses.append(running / max(batches, 1))
-        elapsed = time.perf_counter() - start
+        elapsed = clock() - start
         print(
             f"epoch {len(epoch_losses)}: loss {epoch_losses[-1]:.4f}, {steps} steps, "
             f"{images / elapsed:.0f} images/s, {elapsed / 60:.1f} min",
@@ -501,7 +508,7 @@ def train(config: TrainDetectorConfig) -> dict[str, Any]:
         )
         if stopped != "epochs":
             break
-    seconds = time.perf_counter() - start
+    seconds = clock() - start
     model.eval()
     summary: dict[str, Any] = {
         "out": str(config.out),
@@ -509,13 +516,17 @@ def train(config: TrainDetectorConfig) -> dict[str, Any]:
         "parameters": count_parameters(model),
         "epochs": len(epoch_losses),
         "steps": steps,
+        "schedule_steps": schedule.total_steps,
         "stopped_by": stopped,
         "seconds": round(seconds, 2),
         "images_per_s": round(images / seconds, 1) if seconds > 0 else None,
         "epoch_losses": [round(v, 5) for v in epoch_losses],
         "step_losses": [round(v, 5) for v in step_losses],
     }
-    run = {k: summary[k] for k in ("epochs", "steps", "stopped_by", "seconds", "images_per_s")}
+    run = {
+        k: summary[k]
+        for k in ("epochs", "steps", "schedule_steps", "stopped_by", "seconds", "images_per_s")
+    }
     extra: dict[str, Any] = {"train": config.model_dump(mode="json"), "run": run}
     if config.init is not None:  # the stage before, so a two-stage card tells both
         extra["init"] = _init_extra(config.init)
@@ -523,6 +534,13 @@ def train(config: TrainDetectorConfig) -> dict[str, Any]:
     if config.evaluate_val and (config.data / "meta" / "val.jsonl").is_file():
         summary["val"] = evaluate(config.out, config.data, "val")
     return summary
+
+
+def _stop_reason(steps: int, epoch_steps: int, planned: int) -> str:
+    """Which limit ended a run: any stop before the planned steps is the clock's."""
+    if steps < planned:
+        return "max_minutes"
+    return "epochs" if planned == epoch_steps else "max_steps"
 
 
 def _load_init(model: CenterNet, path: Path) -> None:
@@ -795,7 +813,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--lr", type=float, default=d.lr)
     parser.add_argument("--seed", type=int, default=d.seed)
     parser.add_argument("--threads", type=int, default=d.threads)
-    parser.add_argument("--max-minutes", type=float, default=d.max_minutes)
+    parser.add_argument(
+        "--max-minutes",
+        type=float,
+        default=d.max_minutes,
+        help="time limit: the learning-rate cycle is shortened to end by it",
+    )
     parser.add_argument("--max-steps", type=int, default=None)
     parser.add_argument("--iou-weight", type=float, default=d.iou_weight, help="GIoU loss")
     parser.add_argument(

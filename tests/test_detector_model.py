@@ -312,3 +312,34 @@ def test_train_cli_sets_the_backbone_widths(tiny_dataset: Path, tmp_path: Path) 
             ]
         )
     assert not (tmp_path / "ft.pt").exists()
+
+
+def test_time_limit_shortens_the_cycle_instead_of_cutting_it(
+    tiny_dataset: Path, tmp_path: Path
+) -> None:
+    """On a fake clock of 10 ms a reading: 3 readings an epoch of 2 steps, 15 ms a step."""
+    readings = iter(range(1_000_000))
+
+    def clock() -> float:
+        return next(readings) * 0.01
+
+    config = TrainDetectorConfig(
+        data=tiny_dataset,
+        out=tmp_path / "det.pt",
+        epochs=500,
+        batch=4,
+        threads=1,
+        max_minutes=0.02,  # 1.2 s: about 80 of the 1000 planned steps
+        evaluate_val=False,
+        crop=None,
+    )
+    summary = train(config, clock=clock)
+    # At step 50 the clock reads 0.74 s, so the cycle is fitted to 50 + 31 steps, and
+    # the run ends where the cycle does.
+    assert summary["stopped_by"] == "max_minutes"
+    assert summary["schedule_steps"] == 81
+    assert summary["steps"] == 81
+    assert load_weights(config.out).config == config.model
+    update = {"epochs": 2, "out": tmp_path / "two.pt", "max_minutes": 30.0}
+    full = train(config.model_copy(update=update))
+    assert (full["stopped_by"], full["steps"], full["schedule_steps"]) == ("epochs", 4, 4)
