@@ -901,6 +901,7 @@ def run(args: argparse.Namespace) -> int:
         freeze_detector=args.freeze_detector,
         init=args.init,
         model=_architecture(args.init, args.refine_channels, args.channels),
+        evaluate_val=args.eval_split != "val",  # evaluated below, not twice
     )
     summary = train(config)
     summary.pop("step_losses")
