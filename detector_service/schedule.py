@@ -2,11 +2,12 @@
 
 torch's ``OneCycleLR`` fixes its length when it is built. A run that hits its time limit
 on a slow machine then stops where the learning rate is still high, before the cosine
-has annealed. Measured: the shipped recipe stopped by ``--max-minutes`` at 80 % of its
-schedule scored 71.6 % on the mixed test split against the 82.0 % of the same recipe
-run to the end. ``OneCycle`` draws the same curve (the same formulas and defaults, so an
-unshortened run trains exactly as before) but can be shortened while it runs, so a time
-limit ends the cycle early instead of cutting it.
+has annealed. Measured: ``make detector``'s recipe on textured data, stopped by
+``--max-minutes`` at 80 % of its schedule, scored 71.6 % on the mixed test split
+against the 82.0 % of the same recipe run to the end. ``OneCycle`` draws the same
+curve (the same formulas and defaults, so an unshortened run trains exactly as before)
+but can be shortened while it runs, so a time limit ends the cycle early instead of
+cutting it.
 """
 
 from __future__ import annotations
