@@ -197,14 +197,17 @@ def against(model: CenterNet, other: CenterNet, budget_s: float) -> dict[str, An
 
 def vision_loop(url: str, steps: int) -> dict[str, Any]:
     """Env steps/s of one sim env (one sim worker's loop): physics, render, detect over
-    HTTP, observe; beside the same env under the oracle (no frame at all)."""
+    HTTP, observe; beside the same env under the oracle (no frame at all), and in the
+    detector mode over textured scenery (the textures cost render time)."""
     from shared_schemas.config import EnvConfig
     from sim_server.env import ChaseEnv
 
+    runs = {"oracle": ("oracle", "plain"), "detector": ("detector", "plain")}
+    runs["textured"] = ("detector", "textured")
     out: dict[str, Any] = {}
     for w, h in VISION_SIZES:
-        rates = {}
-        for mode in ("oracle", "detector"):
+        rates, round_trips = {}, {}
+        for name, (mode, scenery) in runs.items():
             config = EnvConfig.model_validate(
                 {
                     "camera": {"width": w, "height": h},
@@ -212,6 +215,7 @@ def vision_loop(url: str, steps: int) -> dict[str, Any]:
                     "scenario": "straight",
                     "observation_mode": mode,
                     "detector": {"url": url},
+                    "scenery": scenery,
                 }
             )
             env = ChaseEnv(config)
@@ -224,15 +228,17 @@ def vision_loop(url: str, steps: int) -> dict[str, Any]:
                     latencies.append(info["detector_latency_ms"])
                 if terminated or truncated:
                     env.reset()
-            rates[mode] = steps / (time.perf_counter() - start)
-            if mode == "detector":
-                rates["detect_round_trip_ms"] = float(np.median(latencies))
+            rates[name] = steps / (time.perf_counter() - start)
+            if latencies:
+                round_trips[name] = float(np.median(latencies))
             env.close()
         out[f"{w}x{h}"] = {
             "oracle_steps_per_s": round(rates["oracle"], 1),
             "detector_steps_per_s": round(rates["detector"], 1),
-            "detect_round_trip_median_ms": round(rates["detect_round_trip_ms"], 3),
+            "textured_detector_steps_per_s": round(rates["textured"], 1),
+            "detect_round_trip_median_ms": round(round_trips["detector"], 3),
             "detector_to_oracle": round(rates["detector"] / rates["oracle"], 3),
+            "textured_to_plain_detector": round(rates["textured"] / rates["detector"], 3),
             "target_steps_per_s": VISION_TARGET if (w, h) == (160, 120) else None,
         }
     return out

@@ -14,7 +14,7 @@ writes hull labels instead.
 
 The scene and the image are randomised the way a deployment varies: intruder
 distance and pose, chaser attitude, ground and building colours, ground and façade
-textures (``detector_service.textures``), random box buildings, sun direction and
+textures (``sim_server.textures``), random box buildings, sun direction and
 colour, sky gradient, night-like exposure, distance-dependent haze, motion blur,
 sensor noise, JPEG artefacts, several resolutions, and frames with no intruder
 (negatives).
@@ -50,10 +50,10 @@ import numpy as np
 import pybullet as p
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from detector_service.textures import TextureBank, TextureConfig
 from shared_schemas.config import CameraConfig, EnvConfig, SpawnConfig
 from sim_server.camera import FAR_M, NEAR_M, PixelBox, pixel_box
 from sim_server.env import ChaseEnv
+from sim_server.textures import TextureBank, TextureConfig
 
 SPLITS = ("train", "val", "test")
 CONFIG_FILE = "dataset.json"
@@ -107,7 +107,7 @@ class DatasetConfig(BaseModel):
         ge=0.0,
         le=1.0,
         description="share of episodes with textured ground and façades "
-        "(detector_service.textures); drawn from each episode's own seed, so the rest of "
+        "(sim_server.textures); drawn from each episode's own seed, so the rest of "
         "the data does not depend on it",
     )
     textures: TextureConfig = Field(default_factory=TextureConfig)
@@ -403,7 +403,9 @@ def _new_episode(
     textures: dict[str, Any] = {}
     texture_rng = np.random.default_rng([seed, TEXTURE_STREAM])
     if bank is not None and texture_rng.random() < cfg.texture_prob:
-        textures = bank.texture_world(env, texture_rng, (ground[0], ground[1], ground[2]), walls)
+        x, y, _ = env.chaser.read().position
+        ground_rgb = (ground[0], ground[1], ground[2])
+        textures = bank.texture_world(env.world, texture_rng, (x, y), ground_rgb, walls)
     return {
         "episode_seed": seed,
         "spawn_distance_m": round(distance, 2),

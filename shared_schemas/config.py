@@ -238,6 +238,12 @@ class EnvConfig(WireModel):
     intruder_min_speed_mps: FiniteFloat = Field(5.0, ge=0.5, le=25.0)
     intruder_max_speed_mps: FiniteFloat = Field(10.0, ge=0.5, le=25.0)
     buildings: int = Field(0, ge=0, le=64, description="random box buildings (occluders)")
+    scenery: Literal["plain", "textured"] = Field(
+        "plain",
+        description="'textured' lays procedural ground and façade textures over the world "
+        "(sim_server.textures), drawn per episode from the env's seed; only rendered "
+        "frames change, never physics, visibility or the oracle's box",
+    )
     wind_mps: tuple[FiniteFloat, FiniteFloat, FiniteFloat] = Field(
         (0.0, 0.0, 0.0), description="steady wind, world frame, m/s"
     )

@@ -51,7 +51,8 @@ from sim_server.intruder import IntruderPath, MixedPath, Reference, build_path
 from sim_server.observation import Observed, make_observer
 from sim_server.quadrotor import Quadrotor, RigidState, Vec3, hull_points
 from sim_server.reward import Reward
-from sim_server.world import Building, World, random_buildings
+from sim_server.textures import scenery_bank
+from sim_server.world import BUILDING_RGBA, GROUND_RGBA, Building, World, random_buildings
 
 VELOCITY_BOUND_MPS = 50.0
 INTRUDER_POSITION_GAIN = 1.0
@@ -268,6 +269,12 @@ class ChaseEnv(gym.Env[np.ndarray, np.ndarray]):
         self._random_buildings = self.world.buildings[len(self.path.buildings()) :]
         # The intruder's paths do not plan around random buildings: let it pass them.
         self.world.ignore_collisions(self.intruder.body, self._random_buildings)
+        if self.config.scenery == "textured":
+            # A child stream: the episode's other draws are those of a plain episode.
+            walls = [BUILDING_RGBA[:3]] * len(self.world.buildings)
+            scenery_bank().texture_world(
+                self.world, rng.spawn(1)[0], chaser_pos[:2], GROUND_RGBA[:3], walls
+            )
         self.chaser_ctl = GuidedController(self.chaser, af.guided, limits.max_vertical_mps)
         self.intruder_ctl = GuidedController(self.intruder, af.guided, INTRUDER_MAX_CLIMB_MPS)
         self.intruder_ctl.reset_target(start.velocity, self.intruder.read().yaw)

@@ -109,6 +109,9 @@ def test_scenario_specs_expand_to_the_paper_evaluation(sim: str) -> None:
     assert (mixed.env.max_steps, mixed.episodes) == (17_500, 1)
     assert (endurance.env.max_steps, endurance.env.scenario.value) == (30_000, "varying_speed")
     assert all(s.episodes == 2 and s.env.max_steps == 1500 for s in scenarios[:-2])
+    assert all(s.env.scenery == "plain" for s in scenarios)
+    textured = resolve_scenarios(EvalConfig(sims=[sim], scenarios=["mixed"], scenery="textured"))
+    assert textured[0].env.scenery == "textured"
 
 
 def test_policy_files_are_checked(tmp_path: Path) -> None:

@@ -1,4 +1,4 @@
-"""Procedural textures for the detector's data: the noise, the images, and real renders."""
+"""Procedural textures: the noise, the images, real renders, and the sim's textured scenery."""
 
 from __future__ import annotations
 
@@ -10,7 +10,9 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
-from detector_service.textures import (
+from shared_schemas.config import CameraConfig, EnvConfig
+from sim_server.env import ChaseEnv
+from sim_server.textures import (
     NEUTRAL_LEVEL,
     TextureBank,
     TextureConfig,
@@ -18,8 +20,6 @@ from detector_service.textures import (
     fractal_noise,
     ground_texture,
 )
-from shared_schemas.config import CameraConfig, EnvConfig
-from sim_server.env import ChaseEnv
 
 
 def spectral_slope(field: np.ndarray) -> float:
@@ -87,7 +87,7 @@ def test_bank_textures_render_tinted_and_again_after_a_reset(tmp_path: Path) -> 
         env.reset(seed=5)
         plain = env.frame()
         green = (0.25, 0.5, 0.2)
-        meta = bank.texture_world(env, np.random.default_rng(0), green, [])
+        meta = bank.texture_world(env.world, np.random.default_rng(0), (0.0, 0.0), green, [])
         textured = env.frame()
         assert meta["texture_ground"] in (0, 1) and meta["texture_facades"] == []
         assert ground_pixels(textured).std(axis=0).min() > ground_pixels(plain).std(axis=0).max()
@@ -97,8 +97,39 @@ def test_bank_textures_render_tinted_and_again_after_a_reset(tmp_path: Path) -> 
         # caches them by path) and a new tint shows.
         env.reset(seed=5)
         assert np.array_equal(env.frame(), plain)
-        bank.texture_world(env, np.random.default_rng(0), (0.6, 0.3, 0.25), [])
+        bank.texture_world(env.world, np.random.default_rng(0), (0.0, 0.0), (0.6, 0.3, 0.25), [])
         r, g, b = ground_pixels(env.frame()).mean(axis=0)
         assert r > 1.5 * g and r > 1.5 * b
     finally:
         env.close()
+
+
+def test_textured_scenery_changes_the_frames_and_nothing_else() -> None:
+    """``scenery: textured`` draws from a child of the episode's stream, so the same seed
+    flies the same episodes as a plain env; only the rendered frames differ."""
+    camera = CameraConfig(width=160, height=120)
+    plain = ChaseEnv(EnvConfig(camera=camera, seed=3, buildings=4))
+    textured = ChaseEnv(EnvConfig(camera=camera, seed=3, buildings=4, scenery="textured"))
+    again = ChaseEnv(EnvConfig(camera=camera, seed=3, buildings=4, scenery="textured"))
+    envs = (plain, textured, again)
+    action = np.array([0.3, 0.1, 0.0, 0.2], dtype=np.float32)
+    try:
+        for episode in range(2):  # the second episode: reset without a seed
+            states = [env.reset()[0] for env in envs]
+            assert all(np.array_equal(states[0], s) for s in states[1:]), episode
+            frames = [env.frame() for env in envs]
+            assert np.array_equal(frames[1], frames[2])  # the env's seed fixes the textures
+            assert ground_pixels(frames[1]).std(axis=0).min() > 5.0
+            assert ground_pixels(frames[0]).std(axis=0).max() < 1.0
+            for _ in range(5):
+                steps = [env.step(action) for env in envs]
+                assert all(np.array_equal(steps[0][0], s[0]) for s in steps[1:])
+                assert steps[0][1] == steps[1][1]  # the reward
+    finally:
+        for env in envs:
+            env.close()
+
+
+def test_env_config_refuses_an_unknown_scenery() -> None:
+    with pytest.raises(ValidationError, match="scenery"):
+        EnvConfig.model_validate({"scenery": "grass"})

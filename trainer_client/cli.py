@@ -60,6 +60,12 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
     )
     ev.add_argument("--obs", default="oracle", choices=["oracle", "detector"])
     ev.add_argument(
+        "--scenery",
+        default="plain",
+        choices=["plain", "textured"],
+        help="textured: procedural ground and façades, for --obs detector (frames only)",
+    )
+    ev.add_argument(
         "--detector",
         help="detector service URL, as the sim servers reach it, for --obs detector; "
         "default: start one on loopback with the shipped weights",
@@ -210,6 +216,7 @@ def _eval(args: argparse.Namespace) -> int:
         "policy": args.policy,
         "compare": args.compare,
         "obs": args.obs,
+        "scenery": args.scenery,
         "scenarios": split_list(args.scenario),
         "episodes": args.episodes,
         "out": args.out,

@@ -67,6 +67,9 @@ class EvalConfig(BaseModel):
     compare: str | None = Field(None, description="a second controller, e.g. 'pid'")
     sims: list[str] = Field(min_length=1)
     obs: Literal["oracle", "detector"] = "oracle"
+    scenery: Literal["plain", "textured"] = Field(
+        "plain", description="the world's look (EnvConfig.scenery); only rendered frames see it"
+    )
     detector: str | None = Field(None, description="detector service URL (obs 'detector')")
     scenarios: list[str] = ["all"]
     episodes: int = Field(5, ge=1, le=1000, description="episodes per named scenario")
@@ -89,6 +92,7 @@ class EvalScenario:
 def resolve_scenarios(config: EvalConfig) -> list[EvalScenario]:
     base = config.env.model_dump()
     base["observation_mode"] = config.obs
+    base["scenery"] = config.scenery
     if config.obs == "detector":
         if config.detector is None:
             raise EvalError("observation mode 'detector' needs a detector service URL")

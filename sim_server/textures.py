@@ -1,10 +1,11 @@
-"""Procedural ground and façade textures for the detector's data (domain randomisation).
+"""Procedural ground and façade textures: the detector's data and the sim's textured scenery.
 
 Why: flat-coloured ground and walls teach a detector that anything with an edge is a
-drone. Real ground has grass, soil, fields and roads at every scale, and buildings
-have windows: clutter of the drone's own size that the detector has to learn to
-ignore. The textures here are drawn, not downloaded (the project ships no third-party
-images), from a seeded generator:
+drone, and a policy flown on a detector's boxes over flat ground never meets the false
+alarms that real ground gives. Real ground has grass, soil, fields and roads at every
+scale, and buildings have windows: clutter of the drone's own size that the detector
+has to learn to ignore. The textures here are drawn, not downloaded (the project ships
+no third-party images), from a seeded generator:
 
 * **ground**: fractal noise (white noise shaped to a power spectrum of 1/f^beta, so
   periodic and therefore seamless when tiled) in brightness and in patches of a second
@@ -13,7 +14,8 @@ images), from a seeded generator:
 * **façades**: a grid of darker (or lit) windows on a wall, stretched over every face
   of a building's box.
 
-Both are drawn grey (neutral) into a bank once per generator and tinted per episode
+Both are drawn grey (neutral) into a bank once per generator (or, for the sim's
+``scenery: textured`` envs, once per process: ``scenery_bank``) and tinted per episode
 with the episode's ground and building colours (PyBullet multiplies a texture by the
 shape's colour). A bank, not a texture per episode, because PyBullet keeps every
 image file it ever loaded in a cache keyed by the file's path, and loading a texture
@@ -27,6 +29,11 @@ size and upsampled, so no feature is smaller than a few texels.
 
 from __future__ import annotations
 
+import atexit
+import functools
+import shutil
+import tempfile
+import threading
 from pathlib import Path
 from typing import Any
 
@@ -35,7 +42,7 @@ import numpy as np
 import pybullet as p
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from sim_server.env import ChaseEnv
+from sim_server.world import World
 
 GROUND_TEXTURE_PX = 256
 FACADE_TEXTURE_PX = 128
@@ -180,16 +187,19 @@ class TextureBank:
 
     def texture_world(
         self,
-        env: ChaseEnv,
+        world: World,
         rng: np.random.Generator,
+        around: tuple[float, float],
         ground_rgb: tuple[float, float, float],
         building_rgbs: list[tuple[float, float, float]],
     ) -> dict[str, Any]:
-        """Texture ``env``'s ground (around the chaser) and buildings; returns the meta.
+        """Texture ``world``'s ground (a quad centred on ``around``) and buildings; returns
+        what was drawn, for a frame's meta.
 
-        Call it after the reset that built the scene: the next reset removes it all.
+        Call it after the ``World.build`` that made the scene: the next build removes it
+        all. The quad is visual only, so physics and line-of-sight rays never meet it.
         """
-        c = env.world.client
+        c = world.client
         ground_index = int(rng.integers(len(self.grounds)))
         tile = float(rng.uniform(*self.cfg.tile_m))
         repeats = 2.0 * QUAD_HALF_SIZE_M / tile
@@ -202,8 +212,9 @@ class TextureBank:
             normals=[[0.0, 0.0, 1.0]] * 4,
             physicsClientId=c,
         )
-        x, y, _ = env.chaser.read().position
-        ground = p.createMultiBody(0.0, -1, quad, basePosition=(x, y, 0.0), physicsClientId=c)
+        ground = p.createMultiBody(
+            0.0, -1, quad, basePosition=(around[0], around[1], 0.0), physicsClientId=c
+        )
         p.changeVisualShape(
             ground,
             -1,
@@ -212,7 +223,7 @@ class TextureBank:
             physicsClientId=c,
         )
         facades = []
-        for body, rgb in zip(env.world.buildings, building_rgbs, strict=True):
+        for body, rgb in zip(world.buildings, building_rgbs, strict=True):
             facades.append(int(rng.integers(len(self.facades))))
             texture = self.load(c, self.facades[facades[-1]])
             p.changeVisualShape(
@@ -223,3 +234,25 @@ class TextureBank:
             "texture_tile_m": round(tile, 2),
             "texture_facades": facades,
         }
+
+
+SCENERY_BANK_SEED = 0
+"""The seed of the sim's bank: every sim process draws the same 32 + 32 textures, so an
+env's seed alone fixes what its episodes look like, on any server."""
+
+_scenery_lock = threading.Lock()
+
+
+def scenery_bank() -> TextureBank:
+    """The process's bank for ``scenery: textured`` envs, drawn on first use (about a
+    second) into a temporary folder that is removed when the process exits. Locked, so
+    envs created at once on a server's threads share one bank."""
+    with _scenery_lock:
+        return _draw_scenery_bank()
+
+
+@functools.cache
+def _draw_scenery_bank() -> TextureBank:
+    folder = Path(tempfile.mkdtemp(prefix="chaser-scenery-"))
+    atexit.register(shutil.rmtree, folder, ignore_errors=True)
+    return TextureBank(folder, np.random.default_rng(SCENERY_BANK_SEED), TextureConfig())
