@@ -202,8 +202,11 @@ def vision_loop(url: str, steps: int) -> dict[str, Any]:
     from shared_schemas.config import EnvConfig
     from sim_server.env import ChaseEnv
 
-    runs = {"oracle": ("oracle", "plain"), "detector": ("detector", "plain")}
-    runs["textured"] = ("detector", "textured")
+    runs = {
+        "oracle": ("oracle", "plain"),
+        "detector": ("detector", "plain"),
+        "textured": ("detector", "textured"),
+    }
     out: dict[str, Any] = {}
     for w, h in VISION_SIZES:
         rates, round_trips = {}, {}
