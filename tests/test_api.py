@@ -291,6 +291,28 @@ def test_create_with_config_is_echoed(server: LocalSimServer, client: SimClient)
         client.delete_env(data["env_id"])
 
 
+def test_textured_scenery_renders_textured_ground_over_http(
+    server: LocalSimServer, client: SimClient
+) -> None:
+    camera = {"width": 160, "height": 120}
+    frames = []
+    for scenery in ("plain", "textured"):
+        config = {"seed": 3, "camera": camera, "scenery": scenery}
+        reply = raw(server.url, "POST", "/v1/envs", json.dumps(config).encode(), JSON)
+        assert reply.status == 201, reply.body[:300]
+        env_id = reply.json()["env_id"]
+        try:
+            assert reply.json()["config"]["scenery"] == scenery
+            client.reset(env_id)
+            frames.append(decode(client.render(env_id)).astype(float))
+        finally:
+            client.delete_env(env_id)
+    ground = [frame[-30:].reshape(-1, 3).std(axis=0) for frame in frames]
+    assert ground[0].max() < 1.0 and ground[1].min() > 5.0  # flat, then textured
+    bad = raw(server.url, "POST", "/v1/envs", b'{"scenery": "grass"}', JSON)
+    assert_error(bad, 422, "validation_error", field="scenery")
+
+
 def test_list_describe_delete_lifecycle(server: LocalSimServer, client: SimClient) -> None:
     env = client.create_env(EnvConfig(scenario=ScenarioName.CIRCULAR))
     listed = {e.env_id: e for e in client.list_envs().envs}
