@@ -1,13 +1,18 @@
-"""The detector's learning-rate schedule: one cycle, which a time limit can shorten.
+"""The detector's learning-rate schedule: one cycle, which a time limit can refit.
 
 torch's ``OneCycleLR`` fixes its length when it is built. A run that hits its time limit
 on a slow machine then stops where the learning rate is still high, before the cosine
 has annealed. Measured: ``make detector``'s recipe on textured data, stopped by
 ``--max-minutes`` at 80 % of its schedule, scored 71.6 % on the mixed test split
 against the 82.0 % of the same recipe run to the end. ``OneCycle`` draws the same
-curve (the same formulas and defaults, so an unshortened run trains exactly as before)
-but can be shortened while it runs, so a time limit ends the cycle early instead of
-cutting it.
+curve (the same formulas and defaults, so a run that fits its limit trains exactly as
+before) but can be refitted while it runs, so a time limit ends the cycle early
+instead of cutting it.
+
+The refit goes both ways, up to the planned length. When it could only shorten, one
+slow spell decided the whole run: the same recipe, slowed to 40 images/s for its
+second epoch by other work on the machine and at 53-54 afterwards, had its cycle fixed
+at 6 718 steps then and ended at 68 of its 90 minutes.
 """
 
 from __future__ import annotations
@@ -36,12 +41,17 @@ class OneCycle:
             raise ValueError(f"total_steps must be at least 1, got {total_steps}")
         self.optimiser = optimiser
         self.peak_lr = peak_lr
+        self.planned_steps = total_steps
         self.total_steps = total_steps
         self.set(0)
 
-    def shorten(self, total_steps: int) -> None:
-        """End the cycle after ``total_steps`` instead (never lengthens it)."""
-        self.total_steps = max(1, min(self.total_steps, total_steps))
+    def fit(self, total_steps: int) -> None:
+        """End the cycle after ``total_steps`` instead, at most the planned length.
+
+        Refitted every ``FIT_EVERY_STEPS`` from a smooth estimate of the speed, the
+        length moves a little at a time, and so does the rate at the current step.
+        """
+        self.total_steps = max(1, min(self.planned_steps, total_steps))
 
     def set(self, step: int) -> None:
         """Put the optimiser at ``step``'s rate and β1."""

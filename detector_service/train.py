@@ -93,7 +93,7 @@ class TrainDetectorConfig(BaseModel):
     max_minutes: float = Field(
         50.0,
         gt=0.0,
-        description="time limit: the learning-rate cycle is shortened to end by it at the "
+        description="time limit: the learning-rate cycle is refitted to end by it at the "
         "speed measured so far (a run that fits keeps its planned steps)",
     )
     max_steps: int | None = Field(None, ge=1, description="stop after this many steps")
@@ -493,7 +493,7 @@ def train(
             images += int(batch["image"].shape[0])
             elapsed = clock() - start
             if steps % FIT_EVERY_STEPS == 0:  # a slow machine ends the cycle early
-                schedule.shorten(fit_to_time(steps, elapsed, budget_s) or planned)
+                schedule.fit(fit_to_time(steps, elapsed, budget_s) or planned)
             if steps >= min(planned, schedule.total_steps) or elapsed > budget_s:
                 stopped = _stop_reason(steps, epoch_steps, planned)
                 break
@@ -817,7 +817,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--max-minutes",
         type=float,
         default=d.max_minutes,
-        help="time limit: the learning-rate cycle is shortened to end by it",
+        help="time limit: the learning-rate cycle is refitted to end by it",
     )
     parser.add_argument("--max-steps", type=int, default=None)
     parser.add_argument("--iou-weight", type=float, default=d.iou_weight, help="GIoU loss")

@@ -343,3 +343,31 @@ def test_time_limit_shortens_the_cycle_instead_of_cutting_it(
     update = {"epochs": 2, "out": tmp_path / "two.pt", "max_minutes": 30.0}
     full = train(config.model_copy(update=update))
     assert (full["stopped_by"], full["steps"], full["schedule_steps"]) == ("epochs", 4, 4)
+
+
+def test_time_limit_lengthens_the_cycle_back_when_the_machine_speeds_up(
+    tiny_dataset: Path, tmp_path: Path
+) -> None:
+    """A fake clock at 20 ms a reading for the first 50 steps (76 readings), then 2 ms."""
+    readings = iter(range(1_000_000))
+
+    def clock() -> float:
+        k = next(readings)
+        return 0.02 * min(k, 76) + 0.002 * max(0, k - 76)
+
+    config = TrainDetectorConfig(
+        data=tiny_dataset,
+        out=tmp_path / "det.pt",
+        epochs=500,
+        batch=4,
+        threads=1,
+        max_minutes=0.05,  # 3 s
+        evaluate_val=False,
+        crop=None,
+    )
+    summary = train(config, clock=clock)
+    # At step 50 (1.5 s) the cycle is fitted to 100 steps; the steps after are ten
+    # times faster, so it is refitted longer, and the run uses its budget.
+    assert summary["stopped_by"] == "max_minutes"
+    assert 150 < summary["schedule_steps"] == summary["steps"] < 1000
+    assert 2.7 < summary["seconds"] <= 3.0

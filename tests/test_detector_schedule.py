@@ -1,4 +1,4 @@
-"""The detector's one-cycle schedule: torch's curve to the float, and shortened on time."""
+"""The detector's one-cycle schedule: torch's curve to the float, and refitted on time."""
 
 from __future__ import annotations
 
@@ -43,9 +43,12 @@ def test_a_shortened_cycle_still_ends_annealed() -> None:
     schedule = OneCycle(optimiser, 3e-3, 1000)
     schedule.set(300)
     mid_lr = optimiser.param_groups[0]["lr"]
-    schedule.shorten(400)
-    schedule.shorten(900)  # never lengthened again
+    schedule.fit(200)
+    schedule.fit(400)  # lengthened back, as the speed recovers ...
     assert schedule.total_steps == 400
+    schedule.fit(5000)  # ... but never past the planned length
+    assert schedule.total_steps == 1000
+    schedule.fit(400)
     schedule.set(399)
     end_lr, end_beta = one_cycle_at(999, 1000, 3e-3)
     assert optimiser.param_groups[0]["lr"] == pytest.approx(end_lr)
