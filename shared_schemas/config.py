@@ -17,6 +17,10 @@ FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
 """A float that refuses NaN and ±inf, so a bad number is a 422, not a crashed env."""
 
 
+Scenery = Literal["plain", "textured"]
+"""How the world looks to the camera: flat colours, or procedural textures on them."""
+
+
 class WireModel(BaseModel):
     """Base of every model on the wire: unknown fields are errors, not silently dropped."""
 
@@ -238,7 +242,7 @@ class EnvConfig(WireModel):
     intruder_min_speed_mps: FiniteFloat = Field(5.0, ge=0.5, le=25.0)
     intruder_max_speed_mps: FiniteFloat = Field(10.0, ge=0.5, le=25.0)
     buildings: int = Field(0, ge=0, le=64, description="random box buildings (occluders)")
-    scenery: Literal["plain", "textured"] = Field(
+    scenery: Scenery = Field(
         "plain",
         description="'textured' lays procedural ground and façade textures over the world "
         "(sim_server.textures), drawn per episode from the env's seed; only rendered "

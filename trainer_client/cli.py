@@ -8,6 +8,9 @@ import json
 import sys
 from collections.abc import Iterator
 from pathlib import Path
+from typing import get_args
+
+from shared_schemas.config import Scenery
 
 
 def add_commands(subparsers: argparse._SubParsersAction) -> None:
@@ -62,7 +65,7 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
     ev.add_argument(
         "--scenery",
         default="plain",
-        choices=["plain", "textured"],
+        choices=get_args(Scenery),
         help="textured: procedural ground and façades, for --obs detector (frames only)",
     )
     ev.add_argument(

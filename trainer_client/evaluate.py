@@ -29,6 +29,7 @@ from shared_schemas.config import (
     TRAINING_SCENARIOS,
     EnvConfig,
     ScenarioName,
+    Scenery,
     Waypoint,
 )
 from shared_schemas.sim import StepResult
@@ -67,7 +68,7 @@ class EvalConfig(BaseModel):
     compare: str | None = Field(None, description="a second controller, e.g. 'pid'")
     sims: list[str] = Field(min_length=1)
     obs: Literal["oracle", "detector"] = "oracle"
-    scenery: Literal["plain", "textured"] = Field(
+    scenery: Scenery = Field(
         "plain", description="the world's look (EnvConfig.scenery); only rendered frames see it"
     )
     detector: str | None = Field(None, description="detector service URL (obs 'detector')")
