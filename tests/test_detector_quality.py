@@ -34,9 +34,12 @@ DETECTION_RATE_FLOOR = 0.7
 """Of the held-out frames (3-30 m, boxes 2-10 px tall, labelled with the drone's own
 pixels): the card says 86 %, below the issue's 99.5 % target, which these weights
 miss; the README says why."""
-CHASE_DETECTION_FLOOR = 0.75
-"""Of the frames of a real chase at 320x240, scored against the oracle's hull boxes
-(boxes ~5 px tall; 77-86 % measured on seeds 11-13, 86 % on seed 11)."""
+CHASE_FLOORS = {"plain": (140, 0.75), "textured": (120, 0.7)}
+"""Frames of a real 150-step chase at 320x240 that the PID, steered by the detector,
+keeps in view, and the share of them the detector's box matches, against the oracle's
+hull boxes (boxes ~5 px tall). Measured on seed 11: 150 and 86 % over plain scenery
+(77-86 % on seeds 11-13), 142 and 84 % over textured scenery (56-84 %: at seed 12 the
+PID, steered by boxes on the ground, loses the drone)."""
 
 
 @pytest.fixture(scope="module")
@@ -87,7 +90,8 @@ def detector_url(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
         yield url
 
 
-def test_detector_mode_sees_the_intruder_the_pid_chases(detector_url: str) -> None:
+@pytest.mark.parametrize("scenery", ["plain", "textured"])
+def test_detector_mode_sees_the_intruder_the_pid_chases(detector_url: str, scenery: str) -> None:
     """Render → HTTP → shipped weights → box, for a whole short chase."""
     config = EnvConfig.model_validate(
         {
@@ -97,6 +101,7 @@ def test_detector_mode_sees_the_intruder_the_pid_chases(detector_url: str) -> No
             "max_steps": 150,
             "observation_mode": "detector",
             "detector": {"url": detector_url},
+            "scenery": scenery,
         }
     )
     env = ChaseEnv(config)
@@ -113,6 +118,7 @@ def test_detector_mode_sees_the_intruder_the_pid_chases(detector_url: str) -> No
         if terminated or truncated:
             break
     env.close()
-    assert len(true_boxes) >= 140  # the PID, steered by the detector, kept it in view
+    in_view, matched = CHASE_FLOORS[scenery]
+    assert len(true_boxes) >= in_view  # the PID, steered by the detector, kept it in view
     ious = box_iou(np.array(seen_boxes), np.array(true_boxes))
-    assert float(np.mean(ious >= 0.5)) >= CHASE_DETECTION_FLOOR
+    assert float(np.mean(ious >= 0.5)) >= matched
