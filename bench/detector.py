@@ -198,7 +198,9 @@ def against(model: CenterNet, other: CenterNet, budget_s: float) -> dict[str, An
 def vision_loop(url: str, steps: int) -> dict[str, Any]:
     """Env steps/s of one sim env (one sim worker's loop): physics, render, detect over
     HTTP, observe; beside the same env under the oracle (no frame at all), and in the
-    detector mode over textured scenery (the textures cost render time)."""
+    detector mode over textured scenery (the textures cost render time). The three
+    envs step in turn, each timed on its own, so a change in the machine's load
+    between them does not show up as a ratio."""
     from shared_schemas.config import EnvConfig
     from sim_server.env import ChaseEnv
 
@@ -209,37 +211,42 @@ def vision_loop(url: str, steps: int) -> dict[str, Any]:
     }
     out: dict[str, Any] = {}
     for w, h in VISION_SIZES:
-        rates, round_trips = {}, {}
-        for name, (mode, scenery) in runs.items():
-            config = EnvConfig.model_validate(
-                {
-                    "camera": {"width": w, "height": h},
-                    "seed": 3,
-                    "scenario": "straight",
-                    "observation_mode": mode,
-                    "detector": {"url": url},
-                    "scenery": scenery,
-                }
+        envs = {
+            name: ChaseEnv(
+                EnvConfig.model_validate(
+                    {
+                        "camera": {"width": w, "height": h},
+                        "seed": 3,
+                        "scenario": "straight",
+                        "observation_mode": mode,
+                        "detector": {"url": url},
+                        "scenery": scenery,
+                    }
+                )
             )
-            env = ChaseEnv(config)
+            for name, (mode, scenery) in runs.items()
+        }
+        seconds = dict.fromkeys(envs, 0.0)
+        latencies: list[float] = []
+        for env in envs.values():
             env.reset()
-            latencies: list[float] = []
-            start = time.perf_counter()
-            for _ in range(steps):
+        for _ in range(steps):
+            for name, env in envs.items():
+                start = time.perf_counter()
                 _, _, terminated, truncated, info = env.step(np.zeros(4))
-                if info["detector_latency_ms"] is not None:
-                    latencies.append(info["detector_latency_ms"])
                 if terminated or truncated:
                     env.reset()
-            rates[name] = steps / (time.perf_counter() - start)
-            if latencies:
-                round_trips[name] = float(np.median(latencies))
+                seconds[name] += time.perf_counter() - start
+                if name == "detector" and info["detector_latency_ms"] is not None:
+                    latencies.append(info["detector_latency_ms"])
+        for env in envs.values():
             env.close()
+        rates = {name: steps / seconds[name] for name in envs}
         out[f"{w}x{h}"] = {
             "oracle_steps_per_s": round(rates["oracle"], 1),
             "detector_steps_per_s": round(rates["detector"], 1),
             "textured_detector_steps_per_s": round(rates["textured"], 1),
-            "detect_round_trip_median_ms": round(round_trips["detector"], 3),
+            "detect_round_trip_median_ms": round(float(np.median(latencies)), 3),
             "detector_to_oracle": round(rates["detector"] / rates["oracle"], 3),
             "textured_to_plain_detector": round(rates["textured"] / rates["detector"], 3),
             "target_steps_per_s": VISION_TARGET if (w, h) == (160, 120) else None,
