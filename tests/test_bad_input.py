@@ -18,7 +18,6 @@ limits, nested unknown fields, slow clients, and the fuzzer's finds:
 from __future__ import annotations
 
 import contextlib
-import http.client
 import json
 import socket
 import threading
@@ -29,6 +28,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from http_helpers import raw
 
 from detector_service.client import DetectorClient
 from detector_service.local_server import LocalDetectorServer
@@ -46,14 +46,10 @@ DEFAULT_MAX_BODY = 1 << 20
 
 
 def post(url: str, path: str, body: bytes, content_type: str | None = JSON) -> tuple[int, Any]:
-    port = int(url.rsplit(":", 1)[1])
-    conn = http.client.HTTPConnection("127.0.0.1", port, timeout=TIMEOUT_S)
-    try:
-        conn.request("POST", path, body=body, headers={"Content-Type": content_type or ""})
-        resp = conn.getresponse()
-        return resp.status, json.loads(resp.read())
-    finally:
-        conn.close()
+    """``raw``'s answer as (status, JSON): like curl, it reads a 413 that the server sent
+    and closed on before the whole body was written (once a broken pipe here)."""
+    reply = raw(url, "POST", path, body, content_type)
+    return reply.status, reply.json()
 
 
 def error(status: int, data: Any, code: str, field: str | None = None) -> ErrorBody:
