@@ -314,6 +314,20 @@ def test_train_cli_sets_the_backbone_widths(tiny_dataset: Path, tmp_path: Path) 
     assert not (tmp_path / "ft.pt").exists()
 
 
+def _planned_1000_steps(data: Path, tmp_path: Path, max_minutes: float) -> TrainDetectorConfig:
+    """500 epochs of the tiny dataset's 2 steps each, under a time limit for a fake clock."""
+    return TrainDetectorConfig(
+        data=data,
+        out=tmp_path / "det.pt",
+        epochs=500,
+        batch=4,
+        threads=1,
+        max_minutes=max_minutes,
+        evaluate_val=False,
+        crop=None,
+    )
+
+
 def test_time_limit_shortens_the_cycle_instead_of_cutting_it(
     tiny_dataset: Path, tmp_path: Path
 ) -> None:
@@ -323,16 +337,7 @@ def test_time_limit_shortens_the_cycle_instead_of_cutting_it(
     def clock() -> float:
         return next(readings) * 0.01
 
-    config = TrainDetectorConfig(
-        data=tiny_dataset,
-        out=tmp_path / "det.pt",
-        epochs=500,
-        batch=4,
-        threads=1,
-        max_minutes=0.02,  # 1.2 s: about 80 of the 1000 planned steps
-        evaluate_val=False,
-        crop=None,
-    )
+    config = _planned_1000_steps(tiny_dataset, tmp_path, 0.02)  # 1.2 s: about 80 of them
     summary = train(config, clock=clock)
     # At step 50 the clock reads 0.74 s, so the cycle is fitted to 50 + 31 steps, and
     # the run ends where the cycle does.
@@ -355,16 +360,7 @@ def test_time_limit_lengthens_the_cycle_back_when_the_machine_speeds_up(
         k = next(readings)
         return 0.02 * min(k, 76) + 0.002 * max(0, k - 76)
 
-    config = TrainDetectorConfig(
-        data=tiny_dataset,
-        out=tmp_path / "det.pt",
-        epochs=500,
-        batch=4,
-        threads=1,
-        max_minutes=0.05,  # 3 s
-        evaluate_val=False,
-        crop=None,
-    )
+    config = _planned_1000_steps(tiny_dataset, tmp_path, 0.05)  # 3 s
     summary = train(config, clock=clock)
     # At step 50 (1.5 s) the cycle is fitted to 100 steps; the steps after are ten
     # times faster, so it is refitted longer, and the run uses its budget.
