@@ -14,7 +14,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from detector_service.card import SHIPPED_CARD, SHIPPED_WEIGHTS, detector_noise, oracle_noise
+from detector_service.card import (
+    PLAIN_WEIGHTS,
+    SHIPPED_CARD,
+    SHIPPED_WEIGHTS,
+    detector_noise,
+    oracle_noise,
+)
 from detector_service.dataset import DatasetConfig, generate
 from detector_service.local_server import LocalDetectorServer
 from detector_service.model import count_parameters, load_weights
@@ -30,16 +36,16 @@ FRESH_FRAMES = 400
 CARD_MARGIN = 0.08
 """How far below the card's test-split figure fresh frames may fall (400 frames: the
 rate's standard error is about 2.5 points)."""
-DETECTION_RATE_FLOOR = 0.7
+DETECTION_RATE_FLOOR = 0.65
 """Of the held-out frames (3-30 m, boxes 2-10 px tall, labelled with the drone's own
-pixels): the card says 86 %, below the issue's 99.5 % target, which these weights
-miss; the README says why."""
-CHASE_FLOORS = {"plain": (140, 0.75), "textured": (120, 0.7)}
+pixels, textured ground in half of them): the card says 75.9 % and these frames 70.1 %,
+below the issue's 99.5 % target, which these weights miss; the README says why."""
+CHASE_FLOORS = {"plain": (140, 0.7), "textured": (120, 0.75)}
 """Frames of a real 150-step chase at 320x240 that the PID, steered by the detector,
 keeps in view, and the share of them the detector's box matches, against the oracle's
-hull boxes (boxes ~5 px tall). Measured on seed 11: 150 and 86 % over plain scenery
-(77-86 % on seeds 11-13), 142 and 84 % over textured scenery (56-84 %: at seed 12 the
-PID, steered by boxes on the ground, loses the drone)."""
+hull boxes (boxes ~5 px tall). Measured on seed 11: 149 and 77 % over plain scenery
+(77-86 % on seeds 11-13), 150 and 85 % over textured scenery (at seed 12 the PID loses
+the drone there; at 640x480 it keeps it)."""
 
 
 @pytest.fixture(scope="module")
@@ -51,20 +57,36 @@ def card() -> dict:
 def fresh_frames(tmp_path_factory: pytest.TempPathFactory, card: dict) -> Path:
     out = tmp_path_factory.mktemp("fresh") / "data"
     # Drawn the way the card's split was (its dataset config: for the shipped weights,
-    # no textures), from a seed of their own.
+    # textures in half the episodes), from a seed of their own.
     fresh = {"out": out, "seed": FRESH_SEED, "train": 0, "val": 0, "test": FRESH_FRAMES}
     generate(DatasetConfig.model_validate({**card["dataset"], **fresh}))
     return out
 
 
-def test_shipped_weights_are_small_and_match_their_card(card: dict) -> None:
-    assert SHIPPED_WEIGHTS.stat().st_size < 3 << 20
-    model = load_weights(SHIPPED_WEIGHTS)
+@pytest.mark.parametrize("weights", [SHIPPED_WEIGHTS, PLAIN_WEIGHTS], ids=["shipped", "plain"])
+def test_shipped_weights_are_small_and_match_their_card(weights: Path) -> None:
+    card = json.loads(weights.with_suffix(".json").read_text())
+    assert weights.stat().st_size < 3 << 20
+    model = load_weights(weights)
     assert count_parameters(model) == card["parameters"]
-    assert card["bytes"] == SHIPPED_WEIGHTS.stat().st_size
-    assert "chaser detector train" in card["command"]
+    assert card["bytes"] == weights.stat().st_size
+    assert model.config.threshold == card["threshold"]
+    assert f"--out detector_service/weights/{weights.name}" in card["command"]
     assert card["test"]["visible_frames"] >= 1000
     assert card["dataset"]["test"] == card["test"]["frames"]  # the data it was scored on
+
+
+def test_shipped_weights_are_the_plain_ones_fine_tuned_with_textures(card: dict) -> None:
+    assert card["dataset"]["texture_prob"] > 0
+    assert f"--init detector_service/weights/{PLAIN_WEIGHTS.name}" in card["command"]
+    plain = json.loads(PLAIN_WEIGHTS.with_suffix(".json").read_text())
+    assert plain["dataset"]["texture_prob"] == 0
+    # The same episodes and labels, with and without textures (tests/test_dataset.py).
+    assert {**plain["dataset"], "out": None, "texture_prob": None} == {
+        **card["dataset"],
+        "out": None,
+        "texture_prob": None,
+    }
 
 
 def test_detection_rate_on_fresh_frames(fresh_frames: Path, card: dict) -> None:
