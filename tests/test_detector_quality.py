@@ -80,6 +80,9 @@ def test_shipped_weights_are_the_plain_ones_fine_tuned_with_textures(card: dict)
     assert card["dataset"]["texture_prob"] > 0
     assert f"--init detector_service/weights/{PLAIN_WEIGHTS.name}" in card["command"]
     plain = json.loads(PLAIN_WEIGHTS.with_suffix(".json").read_text())
+    # The training record the fine-tune read from its --init weights is the plain one's.
+    assert card["init"]["train"] == plain["train"]
+    assert card["init"]["run"] == plain["run"]
     assert plain["dataset"]["texture_prob"] == 0
     # The same episodes and labels, with and without textures (tests/test_dataset.py).
     assert {**plain["dataset"], "out": None, "texture_prob": None} == {
