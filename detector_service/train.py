@@ -32,7 +32,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from pydantic import BaseModel, ConfigDict, Field
-from torch.utils.data import DataLoader, Dataset, Sampler
+from torch.utils.data import DataLoader, Dataset, Sampler, get_worker_info
 
 from detector_service.dataset import read_yolo_labels
 from detector_service.model import (
@@ -90,6 +90,12 @@ class TrainDetectorConfig(BaseModel):
     weight_decay: float = Field(1e-4, ge=0.0)
     seed: int = Field(0, ge=0)
     threads: int = Field(2, ge=1, description="torch intra-op threads")
+    workers: int = Field(
+        0,
+        ge=0,
+        description="loader processes that read and augment frames while the model "
+        "trains (0: in the training loop); reading a PNG takes ~40 % of a step here",
+    )
     max_minutes: float = Field(
         50.0,
         gt=0.0,
@@ -462,7 +468,13 @@ def train(
     if len(dataset) == 0:
         raise DatasetError(f"{config.data}: the train split is empty")
     sampler = ResolutionBatchSampler(dataset, config.batch, seed=config.seed)
-    loader = DataLoader(dataset, batch_sampler=sampler, num_workers=0)
+    loader = DataLoader(
+        dataset,
+        batch_sampler=sampler,
+        num_workers=config.workers,
+        persistent_workers=config.workers > 0,  # each worker's draws go on across epochs
+        worker_init_fn=_seed_worker,
+    )
     epoch_steps = config.epochs * len(sampler)
     planned = epoch_steps if config.max_steps is None else min(epoch_steps, config.max_steps)
     trained = model.refine if config.freeze_detector and model.refine is not None else model
@@ -534,6 +546,16 @@ def train(
     if config.evaluate_val and (config.data / "meta" / "val.jsonl").is_file():
         summary["val"] = evaluate(config.out, config.data, "val")
     return summary
+
+
+def _seed_worker(worker: int) -> None:
+    """A loader worker's own augmentation stream: a copied generator would repeat
+    another worker's crops, flips and gains."""
+    info = get_worker_info()
+    assert info is not None  # called by the DataLoader in a worker
+    dataset = info.dataset
+    assert isinstance(dataset, YoloDataset)
+    dataset.rng = np.random.default_rng([info.seed % 2**32, worker])
 
 
 def _stop_reason(steps: int, epoch_steps: int, planned: int) -> str:
@@ -814,6 +836,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=d.seed)
     parser.add_argument("--threads", type=int, default=d.threads)
     parser.add_argument(
+        "--workers", type=int, default=d.workers, help="loader processes (0: in the loop)"
+    )
+    parser.add_argument(
         "--max-minutes",
         type=float,
         default=d.max_minutes,
@@ -891,6 +916,7 @@ def run(args: argparse.Namespace) -> int:
         lr=args.lr,
         seed=args.seed,
         threads=args.threads,
+        workers=args.workers,
         max_minutes=args.max_minutes,
         max_steps=args.max_steps,
         iou_weight=args.iou_weight,

@@ -27,6 +27,7 @@ from detector_service.model import (
 from detector_service.train import (
     TrainDetectorConfig,
     YoloDataset,
+    _seed_worker,
     box_contrast,
     detection_loss,
     evaluate,
@@ -187,6 +188,25 @@ def test_training_crops_hold_the_whole_box_and_its_pixels(tiny_dataset: Path) ->
             assert np.array_equal(img, full[y : y + 120, x : x + 160])
 
 
+def _loaded_twice(dataset: YoloDataset, workers: int) -> list[torch.Tensor]:
+    """Frame 0, six times, through a loader with ``workers`` processes (seeded)."""
+    torch.manual_seed(7)
+    loader = torch.utils.data.DataLoader(
+        dataset, sampler=[0] * 6, batch_size=1, num_workers=workers, worker_init_fn=_seed_worker
+    )
+    return [batch["image"][0] for batch in loader]
+
+
+def test_loader_workers_draw_their_own_augmentations(tiny_dataset: Path) -> None:
+    augmented = YoloDataset(tiny_dataset, "train", augment=True, crop=(160, 120), seed=3)
+    frames = _loaded_twice(augmented, workers=2)
+    # Items alternate between the two workers: a copied generator would give each
+    # pair the same crop, flip and gain.
+    assert not any(torch.equal(frames[k], frames[k + 1]) for k in (0, 2, 4))
+    again = _loaded_twice(augmented, workers=2)
+    assert all(torch.equal(a, b) for a, b in zip(frames, again, strict=True))
+
+
 def test_tiny_training_and_evaluation(tiny_dataset: Path, tmp_path: Path) -> None:
     out = tmp_path / "det.pt"
     config = TrainDetectorConfig(
@@ -195,13 +215,14 @@ def test_tiny_training_and_evaluation(tiny_dataset: Path, tmp_path: Path) -> Non
         epochs=30,
         batch=4,
         lr=5e-3,
-        threads=2,
+        threads=1,
+        workers=1,
         evaluate_val=False,
         crop=None,
     )
     summary = train(config)
     assert out.is_file()
-    assert summary["steps"] == 60
+    assert summary["steps"] == 60  # one worker, kept across the epochs
     losses = summary["step_losses"]
     assert np.mean(losses[-4:]) < 0.6 * np.mean(losses[:4])
     report = evaluate(out, tiny_dataset, "test", threshold=0.05)
