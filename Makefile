@@ -72,19 +72,12 @@ policy: venv
 	$(BIN)/python -m trainer_client.ship runs/shipped --policy-file best_policy.pt \
 		--command "$(POLICY_CMD) && python -m trainer_client.select runs/shipped --every 4 --episodes 3"
 
-# Generate the detector's data, train the shipped detector weights and write their model
-# card with the measured oracle noise (about 30 + 49 + 3 min for the first stage and 36 + 20 + 3 for the second, on 2 cores).
-# Two stages: weights trained on frames without textures (detector_plain.pt), then
-# fine-tuned on the same episodes with textures in half of them (detector.pt).
-DETECTOR_PLAIN_DATA_CMD := chaser detector dataset --out data/detector-plain --train 15000 --val 2400 --test 2000 --seed 0 --texture-prob 0
-DETECTOR_PLAIN_TRAIN_CMD := chaser detector train --data data/detector-plain --out detector_service/weights/detector_plain.pt --epochs 20 --batch 32 --lr 3e-3 --seed 0 --threads 2 --max-minutes 80 --eval-split val --regress-area neighbourhood --min-radius 1 --iou-weight 1 --negative-weight 3
+# Generate the detector's data (textured ground and façades in half the episodes), train
+# the shipped detector weights and write their model card with the measured oracle noise
+# (about 36 + 47 + 4 min on 2 cores).
 DETECTOR_DATA_CMD := chaser detector dataset --out data/detector --train 15000 --val 2400 --test 2000 --seed 0
-DETECTOR_TRAIN_CMD := chaser detector train --data data/detector --init detector_service/weights/detector_plain.pt --out detector_service/weights/detector.pt --epochs 20 --batch 32 --lr 1e-3 --seed 0 --threads 1 --max-minutes 80 --max-steps 3000 --eval-split val --regress-area neighbourhood --min-radius 1 --iou-weight 1 --negative-weight 10
+DETECTOR_TRAIN_CMD := chaser detector train --data data/detector --out detector_service/weights/detector.pt --epochs 30 --batch 32 --lr 3e-3 --seed 0 --threads 1 --workers 1 --max-minutes 55 --eval-split val --regress-area neighbourhood --min-radius 1 --iou-weight 1 --negative-weight 10
 detector: venv
-	$(BIN)/$(DETECTOR_PLAIN_DATA_CMD)
-	$(BIN)/$(DETECTOR_PLAIN_TRAIN_CMD)
-	$(BIN)/python -m detector_service.card --weights detector_service/weights/detector_plain.pt \
-		--data data/detector-plain --command "$(DETECTOR_PLAIN_DATA_CMD) && $(DETECTOR_PLAIN_TRAIN_CMD)"
 	$(BIN)/$(DETECTOR_DATA_CMD)
 	$(BIN)/$(DETECTOR_TRAIN_CMD)
 	$(BIN)/python -m detector_service.card --data data/detector \

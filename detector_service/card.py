@@ -38,9 +38,6 @@ from shared_schemas.config import OracleNoise
 
 SHIPPED_WEIGHTS = Path(__file__).resolve().parent / "weights" / "detector.pt"
 SHIPPED_CARD = SHIPPED_WEIGHTS.with_suffix(".json")
-PLAIN_WEIGHTS = SHIPPED_WEIGHTS.with_name("detector_plain.pt")
-"""The first stage of ``make detector``: trained on frames without textures, and the
-starting point of the shipped weights' fine-tune on frames with them."""
 LATENCY_SIZES: tuple[tuple[int, int], ...] = ((160, 120), (320, 240), (640, 480))
 THRESHOLDS = tuple(round(0.025 * i, 3) for i in range(2, 21))
 """0.05, 0.075, ..., 0.5: around the chosen threshold the detection rate moves 2-5 points

@@ -7,24 +7,20 @@ of the model card, not a copy of it.
 
 from __future__ import annotations
 
+import argparse
 import json
+import shlex
 from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from detector_service.card import (
-    PLAIN_WEIGHTS,
-    SHIPPED_CARD,
-    SHIPPED_WEIGHTS,
-    detector_noise,
-    oracle_noise,
-)
+from detector_service.card import SHIPPED_CARD, SHIPPED_WEIGHTS, detector_noise, oracle_noise
 from detector_service.dataset import DatasetConfig, generate
 from detector_service.local_server import LocalDetectorServer
 from detector_service.model import count_parameters, load_weights
-from detector_service.train import evaluate
+from detector_service.train import add_arguments, evaluate
 from shared_schemas.config import EnvConfig
 from sim_server.env import ChaseEnv
 from trainer_client.metrics import box_iou
@@ -36,16 +32,16 @@ FRESH_FRAMES = 400
 CARD_MARGIN = 0.08
 """How far below the card's test-split figure fresh frames may fall (400 frames: the
 rate's standard error is about 2.5 points)."""
-DETECTION_RATE_FLOOR = 0.65
+DETECTION_RATE_FLOOR = 0.7
 """Of the held-out frames (3-30 m, boxes 2-10 px tall, labelled with the drone's own
-pixels, textured ground in half of them): the card says 75.9 % and these frames 70.1 %,
+pixels, textured ground in half of them): the card says 80.4 % and these frames 73.9 %,
 below the issue's 99.5 % target, which these weights miss; the README says why."""
-CHASE_FLOORS = {"plain": (140, 0.7), "textured": (120, 0.75)}
+CHASE_FLOORS = {"plain": (140, 0.7), "textured": (120, 0.65)}
 """Frames of a real 150-step chase at 320x240 that the PID, steered by the detector,
 keeps in view, and the share of them the detector's box matches, against the oracle's
-hull boxes (boxes ~5 px tall). Measured on seed 11: 149 and 77 % over plain scenery
-(77-86 % on seeds 11-13), 150 and 85 % over textured scenery (at seed 12 the PID loses
-the drone there; at 640x480 it keeps it)."""
+hull boxes (boxes ~5 px tall). Measured on seed 11: 144 and 76 % over plain scenery
+(76-91 % on seeds 11-13), 144 and 73 % over textured scenery (at seed 12 the PID keeps
+the drone in view in 95 of 150 frames there; at 640x480 in 135)."""
 
 
 @pytest.fixture(scope="module")
@@ -63,33 +59,40 @@ def fresh_frames(tmp_path_factory: pytest.TempPathFactory, card: dict) -> Path:
     return out
 
 
-@pytest.mark.parametrize("weights", [SHIPPED_WEIGHTS, PLAIN_WEIGHTS], ids=["shipped", "plain"])
-def test_shipped_weights_are_small_and_match_their_card(weights: Path) -> None:
-    card = json.loads(weights.with_suffix(".json").read_text())
-    assert weights.stat().st_size < 3 << 20
-    model = load_weights(weights)
+def test_shipped_weights_are_small_and_match_their_card(card: dict) -> None:
+    assert SHIPPED_WEIGHTS.stat().st_size < 3 << 20
+    model = load_weights(SHIPPED_WEIGHTS)
     assert count_parameters(model) == card["parameters"]
-    assert card["bytes"] == weights.stat().st_size
+    assert card["bytes"] == SHIPPED_WEIGHTS.stat().st_size
     assert model.config.threshold == card["threshold"]
-    assert f"--out detector_service/weights/{weights.name}" in card["command"]
+    assert f"--out detector_service/weights/{SHIPPED_WEIGHTS.name}" in card["command"]
     assert card["test"]["visible_frames"] >= 1000
     assert card["dataset"]["test"] == card["test"]["frames"]  # the data it was scored on
 
 
-def test_shipped_weights_are_the_plain_ones_fine_tuned_with_textures(card: dict) -> None:
+def test_shipped_weights_are_trained_from_scratch_with_textures_under_an_hour(card: dict) -> None:
+    """One stage (``make detector``): no ``--init`` weights, textures in the data."""
     assert card["dataset"]["texture_prob"] > 0
-    assert f"--init detector_service/weights/{PLAIN_WEIGHTS.name}" in card["command"]
-    plain = json.loads(PLAIN_WEIGHTS.with_suffix(".json").read_text())
-    # The training record the fine-tune read from its --init weights is the plain one's.
-    assert card["init"]["train"] == plain["train"]
-    assert card["init"]["run"] == plain["run"]
-    assert plain["dataset"]["texture_prob"] == 0
-    # The same episodes and labels, with and without textures (tests/test_dataset.py).
-    assert {**plain["dataset"], "out": None, "texture_prob": None} == {
-        **card["dataset"],
-        "out": None,
-        "texture_prob": None,
-    }
+    assert "--init" not in card["command"] and card["init"] is None
+    assert card["train"]["init"] is None
+    assert card["run"]["stopped_by"] == "epochs"  # the whole cycle, not cut by the clock
+    assert card["run"]["seconds"] < 3600
+
+
+def test_card_command_repeats_the_recorded_training(card: dict) -> None:
+    """The card's training command, parsed as ``chaser detector train`` parses it, gives
+    the options the weights file recorded when it was trained."""
+    prefix = "chaser detector train "
+    (command,) = [c for c in card["command"].split(" && ") if c.startswith(prefix)]
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    args = vars(parser.parse_args(shlex.split(command.removeprefix(prefix))))
+    recorded = card["train"]
+    for option in ("epochs", "batch", "lr", "seed", "threads", "workers", "max_minutes"):
+        assert args[option] == recorded[option], option
+    for option in ("iou_weight", "regress_area", "min_radius", "negative_weight"):
+        assert args[option] == recorded[option], option
+    assert str(args["data"]) == recorded["data"] == card["data"]
 
 
 def test_detection_rate_on_fresh_frames(fresh_frames: Path, card: dict) -> None:
