@@ -94,7 +94,7 @@ class TrainDetectorConfig(BaseModel):
         0,
         ge=0,
         description="loader processes that read and augment frames while the model "
-        "trains (0: in the training loop); reading a PNG takes ~40 % of a step here",
+        "trains (0: in the training loop); reading the PNGs is about half of a step here",
     )
     max_minutes: float = Field(
         50.0,
