@@ -33,11 +33,11 @@ from detector_service.model import (
     save_weights,
     weights_extra,
 )
+from detector_service.settings import DEFAULT_WEIGHTS
 from detector_service.train import DISTANCE_BUCKETS, IOU_HIT, YoloDataset, evaluate, iou
 from shared_schemas.config import OracleNoise
 
-SHIPPED_WEIGHTS = Path(__file__).resolve().parent / "weights" / "detector.pt"
-SHIPPED_CARD = SHIPPED_WEIGHTS.with_suffix(".json")
+SHIPPED_CARD = DEFAULT_WEIGHTS.with_suffix(".json")
 LATENCY_SIZES: tuple[tuple[int, int], ...] = ((160, 120), (320, 240), (640, 480))
 THRESHOLDS = tuple(round(0.025 * i, 3) for i in range(2, 21))
 """0.05, 0.075, ..., 0.5: around the chosen threshold the detection rate moves 2-5 points
@@ -229,7 +229,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m detector_service.card", description=__doc__.split("\n")[0]
     )
-    parser.add_argument("--weights", type=Path, default=SHIPPED_WEIGHTS)
+    parser.add_argument("--weights", type=Path, default=DEFAULT_WEIGHTS)
     parser.add_argument("--data", type=Path, required=True, help="dataset with a test split")
     parser.add_argument("--command", default="", help="the command that made the weights")
     parser.add_argument("--run-summary", type=Path, help="JSON summary printed by the training")

@@ -16,10 +16,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from detector_service.card import SHIPPED_CARD, SHIPPED_WEIGHTS, detector_noise, oracle_noise
+from detector_service.card import SHIPPED_CARD, detector_noise, oracle_noise
 from detector_service.dataset import DatasetConfig, generate
 from detector_service.local_server import LocalDetectorServer
 from detector_service.model import count_parameters, load_weights
+from detector_service.settings import DEFAULT_WEIGHTS
 from detector_service.train import add_arguments, evaluate
 from shared_schemas.config import EnvConfig
 from sim_server.env import ChaseEnv
@@ -60,12 +61,12 @@ def fresh_frames(tmp_path_factory: pytest.TempPathFactory, card: dict) -> Path:
 
 
 def test_shipped_weights_are_small_and_match_their_card(card: dict) -> None:
-    assert SHIPPED_WEIGHTS.stat().st_size < 3 << 20
-    model = load_weights(SHIPPED_WEIGHTS)
+    assert DEFAULT_WEIGHTS.stat().st_size < 3 << 20
+    model = load_weights(DEFAULT_WEIGHTS)
     assert count_parameters(model) == card["parameters"]
-    assert card["bytes"] == SHIPPED_WEIGHTS.stat().st_size
+    assert card["bytes"] == DEFAULT_WEIGHTS.stat().st_size
     assert model.config.threshold == card["threshold"]
-    assert f"--out detector_service/weights/{SHIPPED_WEIGHTS.name}" in card["command"]
+    assert f"--out detector_service/weights/{DEFAULT_WEIGHTS.name}" in card["command"]
     assert card["test"]["visible_frames"] >= 1000
     assert card["dataset"]["test"] == card["test"]["frames"]  # the data it was scored on
 
@@ -88,15 +89,15 @@ def test_card_command_repeats_the_recorded_training(card: dict) -> None:
     add_arguments(parser)
     args = vars(parser.parse_args(shlex.split(command.removeprefix(prefix))))
     recorded = card["train"]
-    for option in ("epochs", "batch", "lr", "seed", "threads", "workers", "max_minutes"):
-        assert args[option] == recorded[option], option
-    for option in ("iou_weight", "regress_area", "min_radius", "negative_weight"):
+    options = ("epochs", "batch", "lr", "seed", "threads", "workers", "max_minutes")
+    losses = ("iou_weight", "regress_area", "min_radius", "negative_weight")
+    for option in options + losses:
         assert args[option] == recorded[option], option
     assert str(args["data"]) == recorded["data"] == card["data"]
 
 
 def test_detection_rate_on_fresh_frames(fresh_frames: Path, card: dict) -> None:
-    report = evaluate(SHIPPED_WEIGHTS, fresh_frames, "test", threads=1)
+    report = evaluate(DEFAULT_WEIGHTS, fresh_frames, "test", threads=1)
     assert report["visible_frames"] >= 0.8 * FRESH_FRAMES
     assert report["detection_rate"] >= DETECTION_RATE_FLOOR, report
     assert report["detection_rate"] >= card["test"]["detection_rate"] - CARD_MARGIN, report
@@ -114,7 +115,7 @@ def test_measured_oracle_noise_is_the_cards(card: dict) -> None:
 @pytest.fixture(scope="module")
 def detector_url(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
     log = tmp_path_factory.mktemp("det") / "det.log"
-    with LocalDetectorServer(SHIPPED_WEIGHTS, log_path=log) as url:
+    with LocalDetectorServer(DEFAULT_WEIGHTS, log_path=log) as url:
         yield url
 
 

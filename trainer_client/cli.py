@@ -139,11 +139,11 @@ def detector_url(spec: str | None, obs: str) -> Iterator[str | None]:
     if spec or obs != "detector":
         yield spec
         return
-    from detector_service.card import SHIPPED_WEIGHTS
     from detector_service.local_server import LocalDetectorServer
+    from detector_service.settings import DEFAULT_WEIGHTS
 
     print("no --detector given: starting a detector service on loopback")
-    with LocalDetectorServer(SHIPPED_WEIGHTS) as url:
+    with LocalDetectorServer(DEFAULT_WEIGHTS) as url:
         yield url
 
 
