@@ -47,6 +47,7 @@ bench: venv
 	$(BIN)/python bench/sim_throughput.py
 	$(BIN)/python bench/trainer_throughput.py
 	$(BIN)/python bench/detector.py
+	$(BIN)/python bench/detector_training.py
 	$(BIN)/python bench/load.py
 	$(BIN)/python bench/hot_path.py
 	$(BIN)/python bench/servers.py

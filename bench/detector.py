@@ -7,6 +7,9 @@ Prints one JSON object:
 * ``with_a_drone``: one rendered 160x120 sim frame with the intruder in view (noise
   frames hold no box, so the edge head never runs on them), with the edge head on and
   off, in alternating rounds: what the edge head costs per frame;
+* ``compiled_against_eager``: the same weights with and without the compiled graphs
+  (``detector_service.model.compile_for_inference``) at 160x120, in alternating
+  rounds: what compiling saves per frame;
 * ``against`` (with ``--against FILE``): a second weights file beside the first at
   160x120, in alternating rounds: what another architecture costs per frame;
 * ``http``: the round trip through ``DetectorClient`` to a real loopback
@@ -51,10 +54,10 @@ from detector_service.settings import DEFAULT_WEIGHTS
 SIZES = ((160, 120), (320, 240), (640, 480))
 BATCHES = (1, 16)
 TARGET_160_MS = 2.0
+"""Issue 3's target: at most 2 ms per 160x120 frame on one core."""
 VISION_SIZES = ((160, 120), (320, 240))
 VISION_TARGET = 80.0
 """Issue 3: env steps/s of one sim worker in detector mode at 160x120."""
-"""Issue 3's target: at most 2 ms per 160x120 frame on one core."""
 MAX_REPS = 500
 
 
@@ -171,11 +174,11 @@ def with_a_drone(model: CenterNet, budget_s: float) -> dict[str, Any]:
     }
 
 
-def against(model: CenterNet, other: CenterNet, budget_s: float) -> dict[str, Any]:
-    """160x120 ms per frame of two weights files (``--against``), taking turns: batch 1
-    and 16 on noise frames, and batch 1 on the frame holding the drone."""
+def side_by_side(detectors: Mapping[str, Detector], budget_s: float) -> dict[str, Any]:
+    """160x120 ms per frame of two detectors, taking turns: batch 1 and 16 on noise
+    frames, and batch 1 on the frame holding the drone; the ratio is second to first."""
     out: dict[str, Any] = {}
-    detectors = {"weights": Detector(model), "against": Detector(other)}
+    first, second = detectors
     drone = drone_frame()
     cases = {
         "batch1": (frames(160, 120, 1), 1),
@@ -185,11 +188,11 @@ def against(model: CenterNet, other: CenterNet, budget_s: float) -> dict[str, An
     for case, (images, per) in cases.items():
         calls = {name: functools.partial(d.detect_batch, images) for name, d in detectors.items()}
         medians = alternating(calls, budget_s, per=per)
-        mine, theirs = statistics.median(medians["weights"]), statistics.median(medians["against"])
+        mine, theirs = statistics.median(medians[first]), statistics.median(medians[second])
         out[f"160x120_{case}"] = {
-            "weights_median_ms": round(mine, 3),
-            "against_median_ms": round(theirs, 3),
-            "against_to_weights": round(theirs / mine, 3),
+            f"{first}_median_ms": round(mine, 3),
+            f"{second}_median_ms": round(theirs, 3),
+            f"{second}_to_{first}": round(theirs / mine, 3),
             "rounds_ms": medians,
         }
     return out
@@ -282,7 +285,17 @@ def main() -> None:
         detector = Detector(model)
         local = in_process(detector, args.budget)
         drone = with_a_drone(model, args.budget)
-        compared = against(model, load_weights(args.against), args.budget) if args.against else None
+        compiled = side_by_side(
+            {"compiled": detector, "eager": Detector(model, compiled=False)}, args.budget
+        )
+        compared = (
+            side_by_side(
+                {"weights": detector, "against": Detector(load_weights(args.against))},
+                args.budget,
+            )
+            if args.against
+            else None
+        )
         with LocalDetectorServer(path) as url:
             http = over_http(url, args.budget)
             vision = vision_loop(url, args.vision_steps)
@@ -310,6 +323,7 @@ def main() -> None:
         "parameters": detector.parameters,
         "in_process_per_frame": local,
         "with_a_drone": drone,
+        "compiled_against_eager": compiled,
         "http": http,
         "ratios": ratios,
         "target_160x120_ms": TARGET_160_MS,

@@ -17,8 +17,10 @@ callers never have to know it.
 
 from __future__ import annotations
 
+import copy
 import math
 import os
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -36,6 +38,9 @@ PAD_MULTIPLE = 16
 """The backbone's deepest stride: inputs are padded to a multiple of it."""
 PRIOR = 0.01
 """Initial heatmap probability (the focal-loss paper's prior): stable early training."""
+COMPILED_SIZES = 8
+"""Frame sizes a ``Detector`` compiles a graph for; frames of further sizes run eagerly,
+so a caller sending many sizes costs no more than one compile (~0.15 s) per size here."""
 
 
 class DetectorError(Exception):
@@ -254,6 +259,30 @@ def fold_batchnorm(model: CenterNet) -> CenterNet:
     return folded.eval()
 
 
+def compile_for_inference(model: CenterNet, example: torch.Tensor) -> torch.jit.ScriptModule:
+    """``model``'s forward as a frozen TorchScript graph for frames of ``example``'s size.
+
+    Why: at 160x120 a forward pass is ~25 small ops, and eager PyTorch's overhead per
+    op is a large share of its ~2 ms. Tracing records the ops once and freezing makes
+    the weights constants (with the weights channels-last, as the frames arrive from
+    numpy): measured side by side at batch 1 and one thread, about 0.7x the eager
+    time; at batch 16, where the overhead is shared, the same. The outputs are the
+    eager model's (tested). A trace keeps the padding and cropping of ``example``'s
+    height and width, so it is only valid for frames of that size (any batch size).
+
+    TorchScript is deprecated in favour of ``torch.compile``, which needs a C++
+    toolchain where it runs (the slim images have none) and compiles for far longer;
+    the pinned torch keeps TorchScript, and ``Detector(compiled=False)`` runs eagerly.
+    """
+    channels_last = copy.deepcopy(model).eval()
+    channels_last.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", torch.jit.TracerWarning)  # the size checks, fixed
+        warnings.simplefilter("ignore", DeprecationWarning)  # see above
+        traced = torch.jit.trace(channels_last, example, check_trace=False)
+        return torch.jit.freeze(traced)
+
+
 def count_parameters(model: nn.Module) -> int:
     return sum(p.numel() for p in model.parameters())
 
@@ -353,14 +382,19 @@ class Detector:
     """Inference on numpy frames: ``detect(image_rgb)`` → boxes in that image's pixels.
 
     Runs under ``torch.inference_mode`` and never touches the thread count: a service
-    sets ``torch.set_num_threads(1)`` per worker process itself.
+    sets ``torch.set_num_threads(1)`` per worker process itself. With ``compiled`` (and
+    no edge head in use) the first frame of each size compiles a graph for that size
+    (``compile_for_inference``), for the first ``COMPILED_SIZES`` sizes seen.
     """
 
-    def __init__(self, model: CenterNet, refine: bool = True) -> None:
+    def __init__(self, model: CenterNet, refine: bool = True, compiled: bool = True) -> None:
         self.model = fold_batchnorm(model)
         self.config = model.config
         self.refine = refine and model.refine is not None
         """Snap small boxes with the edge head (when the weights have one)."""
+        self.compiled = compiled
+        self.graphs: dict[tuple[int, int], torch.jit.ScriptModule] = {}
+        """The compiled graph of each frame size (height, width) seen so far."""
         self.parameters = count_parameters(model)
         """Of the trained model (folding drops the BatchNorm parameters)."""
 
@@ -387,10 +421,19 @@ class Detector:
         t = self.config.threshold if threshold is None else threshold
         with torch.inference_mode():
             if not self.refine:
-                return decode(self.model(batch), t, self.config.top_k, self.config.stride)
+                return decode(self._outputs(batch), t, self.config.top_k, self.config.stride)
             features = self.model.features(batch)
             found = decode(features.outputs, t, self.config.top_k, self.config.stride)
             return self._refined(features, found, shape[1], shape[0])
+
+    def _outputs(self, batch: torch.Tensor) -> torch.Tensor:
+        """The model's outputs, from the compiled graph of the batch's frame size."""
+        size = (int(batch.shape[2]), int(batch.shape[3]))
+        graph = self.graphs.get(size)
+        if graph is None and self.compiled and len(self.graphs) < COMPILED_SIZES:
+            graph = self.graphs[size] = compile_for_inference(self.model, batch[:1])
+        outputs: torch.Tensor = self.model(batch) if graph is None else graph(batch)
+        return outputs
 
     def _refined(
         self, features: Features, found: list[list[Detection]], width: int, height: int

@@ -96,6 +96,12 @@ class TrainDetectorConfig(BaseModel):
         description="loader processes that read and augment frames while the model "
         "trains (0: in the training loop); reading the PNGs is about half of a step here",
     )
+    cache_frames: bool = Field(
+        False,
+        description="keep every train frame in memory once decoded (3 bytes a pixel: "
+        "9 GB for the shipped 15 000-frame split, in each loader process), so reading "
+        "one after the first epoch is a copy, not a PNG decode",
+    )
     max_minutes: float = Field(
         50.0,
         gt=0.0,
@@ -302,7 +308,9 @@ class YoloDataset(Dataset[dict[str, torch.Tensor]]):
 
     Augmentation (when ``augment``): a ``crop``-sized window of larger frames that
     holds the whole box, horizontal flip (boxes mirrored) and a random brightness
-    gain, drawn from the dataset's own seeded generator.
+    gain, drawn from the dataset's own seeded generator. With ``cache`` every frame is
+    decoded once and kept (augmentation never writes into a kept frame); the draws are
+    the same either way.
     """
 
     def __init__(
@@ -318,6 +326,7 @@ class YoloDataset(Dataset[dict[str, torch.Tensor]]):
         regress_area: RegressArea = "centre",
         min_radius: int = 0,
         refine: WindowSampler | None = None,
+        cache: bool = False,
     ) -> None:
         self.root = Path(root)
         self.split = split
@@ -331,6 +340,7 @@ class YoloDataset(Dataset[dict[str, torch.Tensor]]):
         self.min_radius = min_radius
         self.refine = refine
         self.rng = np.random.default_rng(seed)
+        self.frames: dict[int, np.ndarray] | None = {} if cache else None
 
     def __len__(self) -> int:
         return len(self.records)
@@ -353,7 +363,15 @@ class YoloDataset(Dataset[dict[str, torch.Tensor]]):
         return [tuple(b) for b in read_yolo_labels(label, width, height)]  # type: ignore[misc]
 
     def image(self, index: int) -> np.ndarray:
-        return read_rgb(self.root / self.records[index]["image"])
+        """The frame as RGB; with the cache, the kept array (read-only: copy to write)."""
+        if self.frames is None:
+            return read_rgb(self.root / self.records[index]["image"])
+        frame = self.frames.get(index)
+        if frame is None:
+            frame = read_rgb(self.root / self.records[index]["image"])
+            frame.flags.writeable = False
+            self.frames[index] = frame
+        return frame
 
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
         img, boxes = self.image(index), self.boxes(index)
@@ -366,6 +384,8 @@ class YoloDataset(Dataset[dict[str, torch.Tensor]]):
                 boxes = [(width - x1, y0, width - x0, y1) for x0, y0, x1, y1 in boxes]
             gain = float(self.rng.uniform(*self.brightness))
             img = np.clip(img.astype(np.float32) * gain, 0, 255).astype(np.uint8)
+        if not img.flags.writeable:  # a kept frame, not augmented: the tensor gets a copy
+            img = img.copy()
         image = torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1)
         windows = self.refine.sample(boxes, width, height, self.rng) if self.refine else {}
         return {
@@ -464,6 +484,7 @@ def train(
         regress_area=config.regress_area,
         min_radius=config.min_radius,
         refine=refine,
+        cache=config.cache_frames,
     )
     if len(dataset) == 0:
         raise DatasetError(f"{config.data}: the train split is empty")
@@ -839,6 +860,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--workers", type=int, default=d.workers, help="loader processes (0: in the loop)"
     )
     parser.add_argument(
+        "--cache-frames",
+        action="store_true",
+        help="keep decoded train frames in memory (9 GB for the shipped data)",
+    )
+    parser.add_argument(
         "--max-minutes",
         type=float,
         default=d.max_minutes,
@@ -917,6 +943,7 @@ def run(args: argparse.Namespace) -> int:
         seed=args.seed,
         threads=args.threads,
         workers=args.workers,
+        cache_frames=args.cache_frames,
         max_minutes=args.max_minutes,
         max_steps=args.max_steps,
         iou_weight=args.iou_weight,

@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import math
+import shutil
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
+from detector_service import model as model_module
 from detector_service.card import choose_threshold, oracle_noise, set_threshold, threshold_sweep
 from detector_service.dataset import DatasetConfig, generate
 from detector_service.model import (
@@ -24,6 +26,7 @@ from detector_service.model import (
     load_weights,
     save_weights,
 )
+from detector_service.settings import DEFAULT_WEIGHTS
 from detector_service.train import (
     TrainDetectorConfig,
     YoloDataset,
@@ -188,6 +191,22 @@ def test_training_crops_hold_the_whole_box_and_its_pixels(tiny_dataset: Path) ->
             assert np.array_equal(img, full[y : y + 120, x : x + 160])
 
 
+def test_kept_frames_repeat_the_reads_without_the_files(tiny_dataset: Path, tmp_path: Path) -> None:
+    copy = tmp_path / "data"
+    shutil.copytree(tiny_dataset, copy)
+    read = YoloDataset(tiny_dataset, "train", augment=True, crop=(160, 120), seed=5)
+    kept = YoloDataset(copy, "train", augment=True, crop=(160, 120), seed=5, cache=True)
+    for epoch in range(2):
+        for i in range(len(kept)):  # the same crops, flips and gains as reading the files
+            assert torch.equal(kept[i]["image"], read[i]["image"]), (epoch, i)
+        shutil.rmtree(copy / "images", ignore_errors=True)  # now only kept frames serve
+    for i in range(len(kept)):  # augmenting never wrote into a kept frame
+        assert np.array_equal(kept.image(i), read.image(i))
+    whole = YoloDataset(tiny_dataset, "train", cache=True)
+    whole[0]["image"].zero_()  # a caller may write into its tensor, not into the cache
+    assert torch.equal(whole[0]["image"], YoloDataset(tiny_dataset, "train")[0]["image"])
+
+
 def _loaded_twice(dataset: YoloDataset, workers: int) -> list[torch.Tensor]:
     """Frame 0, six times, through a loader with ``workers`` processes (seeded)."""
     torch.manual_seed(7)
@@ -309,6 +328,30 @@ def test_batchnorm_folding_keeps_the_outputs() -> None:
     with torch.inference_mode():
         assert torch.allclose(model(images), folded(images), atol=1e-4)
     assert Detector(model).parameters == count_parameters(model)
+
+
+def test_compiled_graphs_give_the_eager_boxes_per_frame_size(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    model = load_weights(DEFAULT_WEIGHTS)
+    compiled, eager = Detector(model), Detector(model, compiled=False)
+    rng = np.random.default_rng(4)
+    monkeypatch.setattr(model_module, "COMPILED_SIZES", 3)
+    sizes = [(120, 160), (100, 150), (240, 320), (60, 80)]  # 100x150 pads to 112x160
+    for height, width in sizes:
+        for batch in (1, 3):
+            frames = [rng.integers(0, 256, (height, width, 3), dtype=np.uint8)] * batch
+            mine = compiled.detect_batch(frames, threshold=0.01)
+            theirs = eager.detect_batch(frames, threshold=0.01)
+            assert [len(d) for d in mine] == [len(d) for d in theirs]
+            assert sum(len(d) for d in mine) > 0  # boxes to compare
+            for a, b in zip(
+                (d for ds in mine for d in ds), (d for ds in theirs for d in ds), strict=True
+            ):
+                assert a.box() == pytest.approx(b.box(), abs=1e-3)
+                assert a.confidence == pytest.approx(b.confidence, abs=1e-5)
+    assert list(compiled.graphs) == sizes[:3]  # the fourth size ran eagerly
+    assert not eager.graphs
 
 
 def test_train_cli_sets_the_backbone_widths(tiny_dataset: Path, tmp_path: Path) -> None:

@@ -1,0 +1,100 @@
+"""Detector training speed, side by side in one run; prints one JSON object.
+
+Each variant is a real ``detector_service.train.train`` run of the shipped recipe's
+model and loss (160x120 crops, batch 32) over the first ``--frames`` frames of a
+dataset's train split, for ``--steps`` steps:
+
+* ``workers_0_threads_2``: frames read in the training loop, two torch threads;
+* ``workers_1_threads_1``: one loader process reads ahead, one torch thread (what
+  ``make detector`` ran before ``--cache-frames``);
+* ``cache_threads_2``: frames decoded once and kept in memory, two torch threads.
+  Its figure includes the first epoch, which still decodes every frame: with the
+  defaults (320 frames, 200 steps: 20 epochs) that is a twentieth of the run, as over
+  the shipped 30 epochs it is a thirtieth.
+
+Usage: ``python bench/detector_training.py [--data data/detector] [--frames 320]
+[--steps 200]``. Without ``--data`` it first generates ``--frames`` frames the way
+``make detector``'s dataset is made (its resolutions and textures; about 40 s).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from detector_service.dataset import DatasetConfig, generate
+from detector_service.train import TrainDetectorConfig, read_meta, train
+
+VARIANTS: dict[str, dict[str, Any]] = {
+    "workers_0_threads_2": {"workers": 0, "threads": 2},
+    "workers_1_threads_1": {"workers": 1, "threads": 1},
+    "cache_threads_2": {"workers": 0, "threads": 2, "cache_frames": True},
+}
+BASELINE = "workers_1_threads_1"
+
+
+def first_frames(data: Path, frames: int, into: Path) -> Path:
+    """A dataset folder whose train split is ``data``'s first ``frames`` (links, no copies)."""
+    records = read_meta(data, "train")[:frames]
+    (into / "meta").mkdir(parents=True)
+    (into / "meta" / "train.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
+    for folder in ("images", "labels"):
+        (into / folder).symlink_to((data / folder).resolve())
+    return into
+
+
+def images_per_s(data: Path, steps: int, variant: dict[str, Any], out: Path) -> float:
+    config = TrainDetectorConfig(
+        data=data,
+        out=out,
+        epochs=10_000,  # the steps decide
+        max_steps=steps,
+        max_minutes=60.0,
+        regress_area="neighbourhood",
+        min_radius=1,
+        iou_weight=1.0,
+        negative_weight=10.0,
+        evaluate_val=False,
+        **variant,
+    )
+    summary = train(config)
+    rate: float = summary["images_per_s"]
+    return rate
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--data", type=Path, default=None, help="default: generate")
+    parser.add_argument("--frames", type=int, default=320)
+    parser.add_argument("--steps", type=int, default=200)
+    args = parser.parse_args()
+    result: dict[str, Any] = {
+        "machine": f"{platform.machine()}, Python {platform.python_version()}",
+        "torch": torch.__version__,
+        "frames": args.frames,
+        "steps": args.steps,
+    }
+    with tempfile.TemporaryDirectory() as tmp:
+        if args.data is None:
+            args.data = Path(tmp) / "generated"
+            generate(DatasetConfig(out=args.data, train=args.frames, val=0, test=0, seed=1))
+        data = first_frames(args.data, args.frames, Path(tmp) / "data")
+        rates = {
+            name: images_per_s(data, args.steps, variant, Path(tmp) / f"{name}.pt")
+            for name, variant in VARIANTS.items()
+        }
+    result["images_per_s"] = rates
+    result[f"ratio_to_{BASELINE}"] = {
+        name: round(rate / rates[BASELINE], 2) for name, rate in rates.items()
+    }
+    print(json.dumps(result, indent=2))
+
+
+if __name__ == "__main__":
+    main()
