@@ -14,10 +14,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from shared_schemas.config import EnvConfig, OracleNoise
+from trainer_client import checkpoint
 from trainer_client.evaluate import (
     EVAL_SEED,
     EvalConfig,
     EvalError,
+    policy_and_env,
     resolve_scenarios,
     run_scenario,
 )
@@ -123,6 +126,21 @@ def test_policy_files_are_checked(tmp_path: Path) -> None:
     junk.write_bytes(b"not a torch file")
     with pytest.raises(PolicyError):
         load_policy(str(junk))
+
+
+def test_evaluation_observes_without_the_training_noise(tmp_path: Path) -> None:
+    data = checkpoint.load(SHIPPED_POLICY, weights_only=True)
+    noise = OracleNoise(edge_jitter=0.1, miss_rate=[(5.0, 0.2), (25.0, 0.3)])
+    data["env"] = {**data["env"], "oracle_noise": noise.model_dump(mode="json")}
+    noisy = tmp_path / "noisy.pt"
+    checkpoint.save_atomic(data, noisy)
+    _, config = policy_and_env(EvalConfig(sims=["http://127.0.0.1:9"], policy=str(noisy)))
+    assert config.env.oracle_noise == OracleNoise()  # the evaluation's: the exact oracle
+    assert config.env.camera == EnvConfig.model_validate(data["env"]).camera  # the policy's
+    asked = EvalConfig(
+        sims=["http://127.0.0.1:9"], policy=str(noisy), env=EnvConfig(oracle_noise=noise)
+    )
+    assert policy_and_env(asked)[1].env.oracle_noise == noise  # asked for, it is kept
 
 
 def test_evaluation_fails_loudly_when_a_sim_server_dies(sim: str) -> None:

@@ -160,13 +160,20 @@ def load_controller(spec: str, env: EnvConfig) -> Controller:
 
 def policy_and_env(config: EvalConfig) -> tuple[Controller, EvalConfig]:
     """The controller to evaluate, and the config with the env it was trained under
-    (camera, limits, history); the policy file is read once."""
+    (camera, limits, history); the policy file is read once.
+
+    The oracle noise stays the evaluation's own (none by default): it is a training
+    augmentation (``chaser train --oracle-noise``), and inheriting it would score the
+    policy, and the PID beside it, on noisy boxes where the table says oracle.
+    """
     if config.policy == "pid":
         return load_controller("pid", config.env), config
     policy = load_policy(config.policy)
     trained = policy.meta.get("env")
     if trained:
-        config = config.model_copy(update={"env": EnvConfig.model_validate(trained)})
+        env = EnvConfig.model_validate(trained)
+        env = env.model_copy(update={"oracle_noise": config.env.oracle_noise})
+        config = config.model_copy(update={"env": env})
     return policy, config
 
 
