@@ -265,8 +265,8 @@ def compile_for_inference(model: CenterNet, example: torch.Tensor) -> torch.jit.
     Why: at 160x120 a forward pass is ~25 small ops, and eager PyTorch's overhead per
     op is a large share of its ~2 ms. Tracing records the ops once and freezing makes
     the weights constants (with the weights channels-last, as the frames arrive from
-    numpy): measured side by side at batch 1 and one thread, about 0.7x the eager
-    time; at batch 16, where the overhead is shared, the same. The outputs are the
+    numpy): measured side by side at batch 1 and one thread, 0.75-0.8x the eager
+    time; at batch 16, where the overhead is shared, 0.95x. The outputs are the
     eager model's (tested). A trace keeps the padding and cropping of ``example``'s
     height and width, so it is only valid for frames of that size (any batch size).
 
