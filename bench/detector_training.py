@@ -1,8 +1,8 @@
 """Detector training speed, side by side in one run; prints one JSON object.
 
-Each variant is a real ``detector_service.train.train`` run of the shipped recipe's
-model and loss (160x120 crops, batch 32) over the first ``--frames`` frames of a
-dataset's train split, for ``--steps`` steps:
+Each variant is a real ``detector_service.train.train`` run of the shipped recipe as
+its model card records it (model, losses, 160x120 crops, batch 32) over the first
+``--frames`` frames of a dataset's train split, for ``--steps`` steps:
 
 * ``workers_0_threads_2``: frames read in the training loop, two torch threads;
 * ``workers_1_threads_1``: one loader process reads ahead, one torch thread (what
@@ -28,6 +28,7 @@ from typing import Any
 
 import torch
 
+from detector_service.card import SHIPPED_CARD
 from detector_service.dataset import DatasetConfig, generate
 from detector_service.train import TrainDetectorConfig, read_meta, train
 
@@ -50,18 +51,11 @@ def first_frames(data: Path, frames: int, into: Path) -> Path:
 
 
 def images_per_s(data: Path, steps: int, variant: dict[str, Any], out: Path) -> float:
-    config = TrainDetectorConfig(
-        data=data,
-        out=out,
-        epochs=10_000,  # the steps decide
-        max_steps=steps,
-        max_minutes=60.0,
-        regress_area="neighbourhood",
-        min_radius=1,
-        iou_weight=1.0,
-        negative_weight=10.0,
-        evaluate_val=False,
-        **variant,
+    """The shipped recipe as its card records it, with this run's data, steps and loader."""
+    recipe = json.loads(SHIPPED_CARD.read_text())["train"]
+    run = {"data": data, "out": out, "epochs": 10_000, "max_steps": steps, "max_minutes": 60.0}
+    config = TrainDetectorConfig.model_validate(
+        {**recipe, **run, "evaluate_val": False, "init": None, **variant}
     )
     summary = train(config)
     rate: float = summary["images_per_s"]
