@@ -260,15 +260,18 @@ def fold_batchnorm(model: CenterNet) -> CenterNet:
 
 
 def compile_for_inference(model: CenterNet, example: torch.Tensor) -> torch.jit.ScriptModule:
-    """``model``'s forward as a frozen TorchScript graph for frames of ``example``'s size.
+    """``model``'s forward and ``peak_tensors`` as one frozen TorchScript graph for frames
+    of ``example``'s size: frames in, ``(scores, boxes)`` out.
 
-    Why: at 160x120 a forward pass is ~25 small ops, and eager PyTorch's overhead per
-    op is a large share of its ~2 ms. Tracing records the ops once and freezing makes
-    the weights constants (with the weights channels-last, as the frames arrive from
-    numpy): measured side by side at batch 1 and one thread, 0.75-0.8x the eager
-    time; at batch 16, where the overhead is shared, 0.95x. The outputs are the
-    eager model's (tested). A trace keeps the padding and cropping of ``example``'s
-    height and width, so it is only valid for frames of that size (any batch size).
+    Why: at 160x120 a forward pass is ~25 small ops and decoding ~15 more, and eager
+    PyTorch's overhead per op is a large share of the ~2 ms. Tracing records the ops
+    once and freezing makes the weights constants (with the weights channels-last, as
+    the frames arrive from numpy): measured side by side at batch 1 and one thread,
+    0.75-0.8x the eager time; at batch 16, where the overhead is shared, 0.95x. Taking
+    the peaks inside the graph saves another ~0.15 ms a frame on a frame with a drone.
+    The results are the eager model's (tested). A trace keeps the padding and cropping
+    of ``example``'s height and width, so it is only valid for frames of that size (any
+    batch size).
 
     TorchScript is deprecated in favour of ``torch.compile``, which needs a C++
     toolchain where it runs (the slim images have none) and compiles for far longer;
@@ -279,53 +282,76 @@ def compile_for_inference(model: CenterNet, example: torch.Tensor) -> torch.jit.
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", torch.jit.TracerWarning)  # the size checks, fixed
         warnings.simplefilter("ignore", DeprecationWarning)  # see above
-        traced = torch.jit.trace(channels_last, example, check_trace=False)
+        traced = torch.jit.trace(_Peaks(channels_last).eval(), example, check_trace=False)
         return torch.jit.freeze(traced)
+
+
+class _Peaks(nn.Module):
+    """A model whose outputs are its ``peak_tensors``: what ``compile_for_inference`` traces."""
+
+    def __init__(self, model: CenterNet) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        config = self.model.config
+        return peak_tensors(self.model(images), config.top_k, config.stride)
 
 
 def count_parameters(model: nn.Module) -> int:
     return sum(p.numel() for p in model.parameters())
 
 
-def decode(
-    outputs: torch.Tensor, threshold: float, top_k: int = 10, stride: int = 4
-) -> list[list[Detection]]:
-    """Boxes of raw model outputs, per image, best first.
+def peak_tensors(
+    outputs: torch.Tensor, top_k: int = 10, stride: int = 4
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The best ``top_k`` heatmap peaks of raw model outputs: ``(N, k)`` confidences,
+    best first, and their ``(N, k, 4)`` boxes in input pixels.
 
-    A cell counts when its heatmap is the maximum of its 3x3 neighbourhood (so one
-    object gives one box without IoU-based NMS) and its confidence reaches ``threshold``.
+    A cell is a peak when its heatmap is the maximum of its 3x3 neighbourhood, so one
+    object gives one box without IoU-based NMS. Tensor ops only, with no threshold, so
+    that a compiled graph can hold them (``compile_for_inference``); ``detections``
+    applies the threshold.
     """
     if outputs.ndim != 4 or outputs.shape[1] != 5:
         raise ValueError(f"expected (N, 5, h, w) outputs, got {tuple(outputs.shape)}")
-    heat = torch.sigmoid(outputs[:, 0:1].float())
+    outputs = outputs.float()
+    # A compiled graph's outputs are channels-last, and max_pool2d over a one-channel
+    # channels-last map is 4x slower than over a contiguous one (80 against 18 us).
+    heat = torch.sigmoid(outputs[:, 0:1].contiguous())
     peaks = heat * (F.max_pool2d(heat, 3, stride=1, padding=1) == heat)
-    n, w = heat.shape[0], heat.shape[3]
-    flat = peaks.reshape(n, -1)
-    k = min(top_k, flat.shape[1])
-    scores, indices = flat.topk(k, dim=1)
+    n, w = outputs.shape[0], outputs.shape[3]
+    k = min(top_k, outputs.shape[2] * w)
+    scores, indices = peaks.flatten(1).topk(k, dim=1)
+    r = outputs[:, 1:5].flatten(2).gather(2, indices[:, None, :].expand(n, 4, k))
+    cx = (torch.remainder(indices, w) + r[:, 2]) * stride
+    cy = (torch.div(indices, w, rounding_mode="floor") + r[:, 3]) * stride
+    half_w = torch.exp(r[:, 0].clamp(max=8.0)) / 2.0
+    half_h = torch.exp(r[:, 1].clamp(max=8.0)) / 2.0
+    boxes = torch.stack([cx - half_w, cy - half_h, cx + half_w, cy + half_h], dim=2)
+    return scores, boxes
+
+
+def detections(
+    scores: torch.Tensor, boxes: torch.Tensor, threshold: float
+) -> list[list[Detection]]:
+    """The peaks of ``peak_tensors`` whose confidence reaches ``threshold``, per image."""
     result: list[list[Detection]] = []
-    regress = outputs[:, 1:5].float().reshape(n, 4, -1)
-    for i in range(n):
-        keep = scores[i] >= threshold
-        idx = indices[i][keep]
-        conf = scores[i][keep]
-        if idx.numel() == 0:
-            result.append([])
-            continue
-        r = regress[i][:, idx]
-        ys = torch.div(idx, w, rounding_mode="floor").float()
-        xs = (idx % w).float()
-        cx = (xs + r[2]) * stride
-        cy = (ys + r[3]) * stride
-        bw, bh = torch.exp(r[0].clamp(max=8.0)), torch.exp(r[1].clamp(max=8.0))
-        boxes = torch.stack([cx - bw / 2, cy - bh / 2, cx + bw / 2, cy + bh / 2], dim=1)
-        result.append(
-            [
-                Detection(box[0], box[1], box[2], box[3], confidence=c)
-                for box, c in zip(boxes.tolist(), conf.tolist(), strict=True)
-            ]
-        )
+    for row_scores, row_boxes in zip(scores.tolist(), boxes.tolist(), strict=True):
+        found: list[Detection] = []
+        for confidence, (x_low, y_low, x_high, y_high) in zip(row_scores, row_boxes, strict=True):
+            if confidence < threshold:
+                break  # best first: the rest are lower
+            found.append(Detection(x_low, y_low, x_high, y_high, confidence))
+        result.append(found)
     return result
+
+
+def decode(
+    outputs: torch.Tensor, threshold: float, top_k: int = 10, stride: int = 4
+) -> list[list[Detection]]:
+    """Boxes of raw model outputs, per image, best first (``peak_tensors``, thresholded)."""
+    return detections(*peak_tensors(outputs, top_k, stride), threshold)
 
 
 # ---- weights files ---------------------------------------------------------------------------
@@ -421,19 +447,21 @@ class Detector:
         t = self.config.threshold if threshold is None else threshold
         with torch.inference_mode():
             if not self.refine:
-                return decode(self._outputs(batch), t, self.config.top_k, self.config.stride)
+                return detections(*self._peaks(batch), t)
             features = self.model.features(batch)
             found = decode(features.outputs, t, self.config.top_k, self.config.stride)
             return self._refined(features, found, shape[1], shape[0])
 
-    def _outputs(self, batch: torch.Tensor) -> torch.Tensor:
-        """The model's outputs, from the compiled graph of the batch's frame size."""
+    def _peaks(self, batch: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``peak_tensors`` of the batch, from the compiled graph of its frame size."""
         size = (int(batch.shape[2]), int(batch.shape[3]))
         graph = self.graphs.get(size)
         if graph is None and self.compiled and len(self.graphs) < COMPILED_SIZES:
             graph = self.graphs[size] = compile_for_inference(self.model, batch[:1])
-        outputs: torch.Tensor = self.model(batch) if graph is None else graph(batch)
-        return outputs
+        if graph is None:
+            return peak_tensors(self.model(batch), self.config.top_k, self.config.stride)
+        scores, boxes = graph(batch)
+        return scores, boxes
 
     def _refined(
         self, features: Features, found: list[list[Detection]], width: int, height: int

@@ -69,6 +69,8 @@ def test_decode_hand_made_heatmap() -> None:
     assert d.box() == pytest.approx((cx - 6, cy - 3, cx + 6, cy + 3), abs=1e-4)
     assert d.confidence == pytest.approx(1 / (1 + math.exp(-5.0)), abs=1e-6)
     assert decode(out, threshold=0.999, top_k=5) == [[]]
+    corner = torch.zeros(2, 5, 2, 2)  # fewer cells than top_k: every cell, flat, a peak
+    assert [len(d) for d in decode(corner, threshold=0.5, top_k=10)] == [4, 4]
 
 
 @pytest.mark.parametrize(("height", "width"), [(240, 320), (120, 160)])
