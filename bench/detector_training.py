@@ -29,8 +29,9 @@ from typing import Any
 import torch
 
 from detector_service.card import SHIPPED_CARD
+from detector_service.data import read_meta
 from detector_service.dataset import DatasetConfig, generate
-from detector_service.train import TrainDetectorConfig, read_meta, train
+from detector_service.train import TrainDetectorConfig, train
 
 VARIANTS: dict[str, dict[str, Any]] = {
     "workers_0_threads_2": {"workers": 0, "threads": 2},

@@ -41,9 +41,10 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from detector_service.data import YoloDataset
+from detector_service.evaluation import iou
 from detector_service.model import Detector, load_weights
 from detector_service.settings import DEFAULT_WEIGHTS
-from detector_service.train import YoloDataset, iou
 from shared_schemas.config import EnvConfig
 from sim_server.env import ChaseEnv
 from trainer_client.ddpg import DDPGConfig

@@ -24,7 +24,9 @@ from typing import Any
 import numpy as np
 import torch
 
+from detector_service.data import YoloDataset
 from detector_service.dataset import CONFIG_FILE, DatasetConfig
+from detector_service.evaluation import DISTANCE_BUCKETS, IOU_HIT, evaluate, iou
 from detector_service.model import (
     CenterNet,
     Detector,
@@ -34,7 +36,6 @@ from detector_service.model import (
     weights_extra,
 )
 from detector_service.settings import DEFAULT_WEIGHTS
-from detector_service.train import DISTANCE_BUCKETS, IOU_HIT, YoloDataset, evaluate, iou
 from shared_schemas.config import OracleNoise
 
 SHIPPED_CARD = DEFAULT_WEIGHTS.with_suffix(".json")

@@ -12,7 +12,10 @@ import torch
 
 from detector_service import model as model_module
 from detector_service.card import choose_threshold, oracle_noise, set_threshold, threshold_sweep
+from detector_service.data import YoloDataset, read_meta
 from detector_service.dataset import DatasetConfig, generate
+from detector_service.evaluation import box_contrast, evaluate
+from detector_service.loss import detection_loss, make_targets
 from detector_service.model import (
     CenterNet,
     Detector,
@@ -27,17 +30,7 @@ from detector_service.model import (
     save_weights,
 )
 from detector_service.settings import DEFAULT_WEIGHTS
-from detector_service.train import (
-    TrainDetectorConfig,
-    YoloDataset,
-    _seed_worker,
-    box_contrast,
-    detection_loss,
-    evaluate,
-    make_targets,
-    read_meta,
-    train,
-)
+from detector_service.train import TrainDetectorConfig, _seed_worker, train
 from detector_service.train import main as train_main
 from shared_schemas.config import OracleNoise
 

@@ -18,10 +18,11 @@ import pytest
 
 from detector_service.card import SHIPPED_CARD, detector_noise, oracle_noise
 from detector_service.dataset import DatasetConfig, generate
+from detector_service.evaluation import evaluate
 from detector_service.local_server import LocalDetectorServer
 from detector_service.model import count_parameters, load_weights
 from detector_service.settings import DEFAULT_WEIGHTS
-from detector_service.train import add_arguments, evaluate
+from detector_service.train import add_arguments
 from shared_schemas.config import EnvConfig
 from sim_server.env import ChaseEnv
 from trainer_client.metrics import box_iou

@@ -10,6 +10,7 @@ import torch
 import torch.nn.functional as F
 
 from detector_service.card import make_card
+from detector_service.data import YoloDataset
 from detector_service.dataset import DatasetConfig, generate
 from detector_service.model import (
     CenterNet,
@@ -31,7 +32,7 @@ from detector_service.refine import (
 )
 from detector_service.service import DetectorService
 from detector_service.settings import DetectorServerSettings
-from detector_service.train import TrainDetectorConfig, YoloDataset, train
+from detector_service.train import TrainDetectorConfig, train
 
 
 @pytest.mark.parametrize("stride", [2, 4])
