@@ -336,15 +336,16 @@ def detections(
     scores: torch.Tensor, boxes: torch.Tensor, threshold: float
 ) -> list[list[Detection]]:
     """The peaks of ``peak_tensors`` whose confidence reaches ``threshold``, per image."""
-    result: list[list[Detection]] = []
-    for row_scores, row_boxes in zip(scores.tolist(), boxes.tolist(), strict=True):
-        found: list[Detection] = []
-        for confidence, (x_low, y_low, x_high, y_high) in zip(row_scores, row_boxes, strict=True):
-            if confidence < threshold:
-                break  # best first: the rest are lower
-            found.append(Detection(x_low, y_low, x_high, y_high, confidence))
-        result.append(found)
-    return result
+    return [
+        [
+            Detection(x_low, y_low, x_high, y_high, confidence)
+            for confidence, (x_low, y_low, x_high, y_high) in zip(
+                row_scores, row_boxes, strict=True
+            )
+            if confidence >= threshold  # False for NaN: broken weights give no box
+        ]
+        for row_scores, row_boxes in zip(scores.tolist(), boxes.tolist(), strict=True)
+    ]
 
 
 def decode(

@@ -64,6 +64,10 @@ def test_decode_hand_made_heatmap() -> None:
     assert decode(out, threshold=0.999, top_k=5) == [[]]
     corner = torch.zeros(2, 5, 2, 2)  # fewer cells than top_k: every cell, flat, a peak
     assert [len(d) for d in decode(corner, threshold=0.5, top_k=10)] == [4, 4]
+    out[0, 0, 10, 20] = math.nan  # broken weights: no box with a NaN confidence,
+    out[0, 0, 5, 5] = 3.0  # and the boxes after it in the ranking are kept
+    (dets,) = decode(out, threshold=0.5, top_k=5)
+    assert [d.confidence for d in dets] == pytest.approx([1 / (1 + math.exp(-3.0))])
 
 
 @pytest.mark.parametrize(("height", "width"), [(240, 320), (120, 160)])
@@ -335,7 +339,9 @@ def test_compiled_graphs_give_the_eager_boxes_per_frame_size(
     sizes = [(120, 160), (100, 150), (240, 320), (60, 80)]  # 100x150 pads to 112x160
     for height, width in sizes:
         for batch in (1, 3):
-            frames = [rng.integers(0, 256, (height, width, 3), dtype=np.uint8)] * batch
+            frames = [
+                rng.integers(0, 256, (height, width, 3), dtype=np.uint8) for _ in range(batch)
+            ]
             mine = compiled.detect_batch(frames, threshold=0.01)
             theirs = eager.detect_batch(frames, threshold=0.01)
             assert [len(d) for d in mine] == [len(d) for d in theirs]
