@@ -51,9 +51,10 @@ def first_frames(data: Path, frames: int, into: Path) -> Path:
     return into
 
 
-def images_per_s(data: Path, steps: int, variant: dict[str, Any], out: Path) -> float:
-    """The shipped recipe as its card records it, with this run's data, steps and loader."""
-    recipe = json.loads(SHIPPED_CARD.read_text())["train"]
+def images_per_s(
+    recipe: dict[str, Any], data: Path, steps: int, variant: dict[str, Any], out: Path
+) -> float:
+    """``recipe`` (a model card's ``train`` record) with this run's data, steps and loader."""
     run = {"data": data, "out": out, "epochs": 10_000, "max_steps": steps, "max_minutes": 60.0}
     config = TrainDetectorConfig.model_validate(
         {**recipe, **run, "evaluate_val": False, "init": None, **variant}
@@ -80,8 +81,9 @@ def main() -> None:
             args.data = Path(tmp) / "generated"
             generate(DatasetConfig(out=args.data, train=args.frames, val=0, test=0, seed=1))
         data = first_frames(args.data, args.frames, Path(tmp) / "data")
+        recipe = json.loads(SHIPPED_CARD.read_text())["train"]
         rates = {
-            name: images_per_s(data, args.steps, variant, Path(tmp) / f"{name}.pt")
+            name: images_per_s(recipe, data, args.steps, variant, Path(tmp) / f"{name}.pt")
             for name, variant in VARIANTS.items()
         }
     result["images_per_s"] = rates

@@ -287,7 +287,8 @@ def compile_for_inference(model: CenterNet, example: torch.Tensor) -> torch.jit.
 
 
 class _Peaks(nn.Module):
-    """A model whose outputs are its ``peak_tensors``: what ``compile_for_inference`` traces."""
+    """A model whose outputs are its ``peak_tensors``: what ``compile_for_inference``
+    traces, and what ``Detector`` runs eagerly for sizes without a graph."""
 
     def __init__(self, model: CenterNet) -> None:
         super().__init__()
@@ -420,6 +421,8 @@ class Detector:
         self.refine = refine and model.refine is not None
         """Snap small boxes with the edge head (when the weights have one)."""
         self.compiled = compiled
+        self.eager = _Peaks(self.model).eval()
+        """``peak_tensors`` of the folded model, eagerly: the forward every graph traces."""
         self.graphs: dict[tuple[int, int], torch.jit.ScriptModule] = {}
         """The compiled graph of each frame size (height, width) seen so far."""
         self.parameters = count_parameters(model)
@@ -459,9 +462,7 @@ class Detector:
         graph = self.graphs.get(size)
         if graph is None and self.compiled and len(self.graphs) < COMPILED_SIZES:
             graph = self.graphs[size] = compile_for_inference(self.model, batch[:1])
-        if graph is None:
-            return peak_tensors(self.model(batch), self.config.top_k, self.config.stride)
-        scores, boxes = graph(batch)
+        scores, boxes = (self.eager if graph is None else graph)(batch)
         return scores, boxes
 
     def _refined(
