@@ -10,7 +10,9 @@ resolution, the pixels' own box reaches IoU >= 0.5 with the hull box in only 59 
 (160x120), 64 % (320x240) and 84 % (640x480) of frames: against hull labels, any
 detector doing better has to guess at parts the image does not show. Each record
 keeps both (``box_px`` the label, ``hull_box_px`` the oracle's); ``label="hull"``
-writes hull labels instead.
+writes hull labels instead. In a motion-blurred frame the drone is a smear, and
+``blur_label="swept"`` labels the box it sweeps during the exposure (``swept_box``)
+rather than its box at mid-exposure (``sharp_box_px``, kept in the record).
 
 The scene and the image are randomised the way a deployment varies: intruder
 distance and pose, chaser attitude, ground and building colours, ground and façade
@@ -65,6 +67,7 @@ HIDDEN_Z_M = -100.0
 
 Range = tuple[float, float]
 LabelSource = Literal["pixels", "hull"]
+BlurLabel = Literal["swept", "sharp"]
 
 
 class DatasetConfig(BaseModel):
@@ -86,6 +89,11 @@ class DatasetConfig(BaseModel):
         "pixels",
         description="pixels: the box of the intruder's rendered pixels (segmentation mask); "
         "hull: the oracle's projection of its 3-D hull",
+    )
+    blur_label: BlurLabel = Field(
+        "sharp",
+        description="in a motion-blurred frame, swept: the box the drone sweeps during the "
+        "exposure (what the image shows); sharp: its box at mid-exposure, as if unblurred",
     )
     hfov_deg: float = Field(80.0, ge=20.0, le=150.0, description="camera horizontal FOV")
     negative_fraction: float = Field(0.1, ge=0.0, le=1.0, description="share with no intruder")
@@ -177,6 +185,50 @@ def yolo_line(box: PixelBox, width: int, height: int) -> str:
     xc, yc = (x0 + x1) / 2.0 / width, (y0 + y1) / 2.0 / height
     bw, bh = (x1 - x0) / width, (y1 - y0) / height
     return f"0 {xc:.6f} {yc:.6f} {bw:.6f} {bh:.6f}"
+
+
+def swept_box(
+    box: PixelBox, length_px: float, angle_deg: float, width: int, height: int
+) -> PixelBox:
+    """The box ``box`` sweeps along a motion-blur streak, clipped to the image.
+
+    The blur kernel is a streak centred on each pixel (``_motion_kernel``), so the
+    exposure smears the drone ``length_px / 2`` either way along ``angle_deg``: the
+    smear is what the frame shows and what a person annotating it would box. Its
+    centre is the unblurred box's, so a policy that centres the box sees no change.
+    """
+    x0, y0, x1, y1 = box
+    dx = abs(math.cos(math.radians(angle_deg))) * length_px / 2.0
+    dy = abs(math.sin(math.radians(angle_deg))) * length_px / 2.0
+    return (
+        max(0.0, x0 - dx),
+        max(0.0, y0 - dy),
+        min(float(width), x1 + dx),
+        min(float(height), y1 + dy),
+    )
+
+
+def label_box(record: dict[str, Any], blur_label: BlurLabel) -> PixelBox | None:
+    """The label of a frame from its meta record alone: its unblurred box (``sharp_box_px``,
+    or ``box_px`` in data written before that field), swept along the blur if asked.
+
+    The generator writes labels through this too, from the rounded values the record
+    keeps, so any dataset's labels can be rewritten for the other ``blur_label`` from its
+    meta and match what generating it again would write.
+    """
+    sharp = record["sharp_box_px"] if "sharp_box_px" in record else record["box_px"]
+    if sharp is None:
+        return None
+    x0, y0, x1, y1 = (float(v) for v in sharp)
+    if blur_label == "sharp" or not record["blur"]:
+        return (x0, y0, x1, y1)
+    return swept_box(
+        (x0, y0, x1, y1),
+        record["blur_px"],
+        record["blur_angle_deg"],
+        record["width"],
+        record["height"],
+    )
 
 
 def read_yolo_labels(path: Path | str, width: int, height: int) -> list[PixelBox]:
@@ -510,6 +562,11 @@ def _generate_split(
                 name = f"{written:06d}"
                 cv2.imwrite(str(images / f"{name}.png"), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
                 w, h = res
+                sharp = None if box is None else [round(v, 3) for v in box]
+                if box is not None and conditions["blur"] and cfg.blur_label == "swept":
+                    box = label_box(
+                        {"sharp_box_px": sharp, "width": w, "height": h, **conditions}, "swept"
+                    )
                 label = "" if box is None else yolo_line(box, w, h) + "\n"
                 (labels / f"{name}.txt").write_text(label)
                 roll, pitch = _attitude_deg(env)
@@ -520,8 +577,10 @@ def _generate_split(
                     "positive": box is not None,
                     "negative_reason": reason,
                     "box_px": None if box is None else [round(v, 3) for v in box],
+                    "sharp_box_px": sharp,
                     "hull_box_px": None if hull is None else [round(v, 3) for v in hull],
                     "label": cfg.label,
+                    "blur_label": cfg.blur_label,
                     "distance_m": None if hidden else round(distance, 3),
                     "scenario": env.scenario.value,
                     "step": env.step_count,
@@ -600,6 +659,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="share of episodes with textured ground and buildings",
     )
     parser.add_argument(
+        "--blur-label",
+        choices=("swept", "sharp"),
+        default=DatasetConfig.model_fields["blur_label"].default,
+        help="label of a motion-blurred frame: the box the drone sweeps in the exposure, "
+        "or its unblurred box",
+    )
+    parser.add_argument(
         "--label",
         choices=("pixels", "hull"),
         default="pixels",
@@ -618,6 +684,7 @@ def run(args: argparse.Namespace) -> int:
         negative_fraction=args.negative_fraction,
         texture_prob=args.texture_prob,
         label=args.label,
+        blur_label=args.blur_label,
     )
     print(json.dumps(generate(config), indent=2))
     return 0

@@ -17,8 +17,10 @@ from detector_service.dataset import (
     DatasetConfig,
     _motion_kernel,
     generate,
+    label_box,
     main,
     read_yolo_labels,
+    swept_box,
     yolo_line,
 )
 
@@ -200,6 +202,69 @@ def test_motion_kernel_is_a_centred_streak_of_that_length(length: float, angle: 
     across = ((xs - c) * -uy + (ys - c) * ux) ** 2
     assert length**2 / 12 - 0.02 <= (kernel * along).sum() <= length**2 / 12 + 0.25
     assert (kernel * across).sum() <= 0.25
+
+
+@pytest.mark.parametrize(
+    ("angle", "want"),
+    [
+        (0.0, (8.0, 10.0, 15.0, 12.0)),
+        (90.0, (10.0, 8.0, 13.0, 14.0)),
+        (135.0, (8.586, 8.586, 14.414, 13.414)),
+    ],
+)
+def test_swept_box_is_the_box_smeared_half_the_streak_either_way(
+    angle: float, want: tuple[float, float, float, float]
+) -> None:
+    assert swept_box((10.0, 10.0, 13.0, 12.0), 4.0, angle, 160, 120) == pytest.approx(
+        want, abs=1e-3
+    )
+    # clipped to the image; the centre of an unclipped box does not move
+    assert swept_box((0.5, 1.0, 4.0, 3.0), 4.0, 0.0, 5, 120) == (0.0, 1.0, 5.0, 3.0)
+
+
+@pytest.mark.parametrize(("length", "angle"), [(2.8, 20.0), (5.6, 100.0), (9.2, 160.0)])
+def test_swept_box_is_where_the_kernel_smears_a_drone(length: float, angle: float) -> None:
+    """The label's geometry and the image's blur agree: blurring a drone's mask with the
+    dataset's own kernel covers the swept box, to the bilinear splat's pixel."""
+    mask = np.zeros((60, 80), np.float32)
+    mask[25:29, 30:36] = 1.0  # the box (30, 25, 36, 29) in pixel edges
+    smeared = cv2.filter2D(mask, -1, _motion_kernel(length, angle))
+    ys, xs = np.nonzero(smeared > 1e-3)
+    support = (xs.min(), ys.min(), xs.max() + 1.0, ys.max() + 1.0)
+    swept = swept_box((30.0, 25.0, 36.0, 29.0), length, angle, 80, 60)
+    assert swept == pytest.approx(support, abs=1.0)
+    assert swept[2] - swept[0] > 6.0 and swept[3] - swept[1] > 4.0
+
+
+def test_swept_blur_labels_change_only_the_blurred_frames_labels(
+    dataset: tuple[Path, dict[str, Any]], tmp_path: Path
+) -> None:
+    out, _ = dataset
+    swept = tmp_path / "swept"
+    generate(small_config(swept).model_copy(update={"blur_label": "swept"}))
+    blurred = 0
+    for r in all_records(swept):
+        (twin,) = [
+            t for t in records(out, Path(r["image"]).parent.name) if t["image"] == r["image"]
+        ]
+        assert (swept / r["image"]).read_bytes() == (out / r["image"]).read_bytes()
+        assert r["sharp_box_px"] == twin["box_px"] and r["blur_label"] == "swept"
+        text = label_of(swept, r).read_text()
+        if not (r["positive"] and r["blur"]):
+            assert text == label_of(out, twin).read_text()
+            continue
+        blurred += 1
+        (box,) = read_yolo_labels(label_of(swept, r), r["width"], r["height"])
+        x0, y0, x1, y1 = r["sharp_box_px"]
+        assert box[0] <= x0 + 1e-3 and box[1] <= y0 + 1e-3, (box, r["sharp_box_px"])
+        assert box[2] >= x1 - 1e-3 and box[3] >= y1 - 1e-3, (box, r["sharp_box_px"])
+        assert (box[2] - box[0]) * (box[3] - box[1]) > (x1 - x0) * (y1 - y0)
+        # the label follows from the sharp twin's meta alone: old data can be relabelled
+        relabelled = label_box(twin, "swept")
+        assert relabelled is not None
+        assert yolo_line(relabelled, r["width"], r["height"]) + "\n" == text
+        assert label_box(twin, "sharp") == pytest.approx(twin["box_px"])
+    assert blurred > 0
 
 
 def test_same_seed_same_labels_and_meta(
