@@ -212,9 +212,10 @@ def label_box(record: dict[str, Any], blur_label: BlurLabel) -> PixelBox | None:
     """The label of a frame from its meta record alone: its unblurred box (``sharp_box_px``,
     or ``box_px`` in data written before that field), swept along the blur if asked.
 
-    The generator writes labels through this too, from the rounded values the record
-    keeps, so any dataset's labels can be rewritten for the other ``blur_label`` from its
-    meta and match what generating it again would write.
+    The generator writes a blurred frame's swept label through this, from the rounded
+    values the record keeps, so a dataset made with ``blur_label="sharp"`` can be
+    relabelled from its meta alone and match, byte for byte, what generating it again
+    with ``"swept"`` would write.
     """
     sharp = record["sharp_box_px"] if "sharp_box_px" in record else record["box_px"]
     if sharp is None:
