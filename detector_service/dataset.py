@@ -194,8 +194,9 @@ def swept_box(
 
     The blur kernel is a streak centred on each pixel (``_motion_kernel``), so the
     exposure smears the drone ``length_px / 2`` either way along ``angle_deg``: the
-    smear is what the frame shows and what a person annotating it would box. Its
-    centre is the unblurred box's, so a policy that centres the box sees no change.
+    smear is what the frame shows and what a person annotating it would box. Unless
+    the image's edge clips it, its centre is the unblurred box's, so a policy that
+    centres the box sees no change.
     """
     x0, y0, x1, y1 = box
     dx = abs(math.cos(math.radians(angle_deg))) * length_px / 2.0

@@ -218,7 +218,7 @@ def test_swept_box_is_the_box_smeared_half_the_streak_either_way(
     assert swept_box((10.0, 10.0, 13.0, 12.0), 4.0, angle, 160, 120) == pytest.approx(
         want, abs=1e-3
     )
-    # clipped to the image; the centre of an unclipped box does not move
+    # clipped to the image (unclipped, as above, the centre stays where it was)
     assert swept_box((0.5, 1.0, 4.0, 3.0), 4.0, 0.0, 5, 120) == (0.0, 1.0, 5.0, 3.0)
 
 
