@@ -213,10 +213,10 @@ def label_box(record: dict[str, Any], blur_label: BlurLabel) -> PixelBox | None:
     """The label of a frame from its meta record alone: its unblurred box (``sharp_box_px``,
     or ``box_px`` in data written before that field), swept along the blur if asked.
 
-    The generator writes a blurred frame's swept label through this, from the rounded
-    values the record keeps, so a dataset made with ``blur_label="sharp"`` can be
-    relabelled from its meta alone and match, byte for byte, what generating it again
-    with ``"swept"`` would write.
+    The generator computes a blurred frame's swept label from the same rounded values
+    the record keeps, so a dataset made with ``blur_label="sharp"`` can be relabelled
+    from its meta alone and match, byte for byte, what generating it again with
+    ``"swept"`` would write.
     """
     sharp = record["sharp_box_px"] if "sharp_box_px" in record else record["box_px"]
     if sharp is None:
@@ -565,10 +565,11 @@ def _generate_split(
                 cv2.imwrite(str(images / f"{name}.png"), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
                 w, h = res
                 sharp = None if box is None else [round(v, 3) for v in box]
-                if box is not None and conditions["blur"] and cfg.blur_label == "swept":
-                    box = label_box(
-                        {"sharp_box_px": sharp, "width": w, "height": h, **conditions}, "swept"
-                    )
+                if sharp is not None and conditions["blur"] and cfg.blur_label == "swept":
+                    # from the values the record keeps, as label_box computes it from them
+                    x0, y0, x1, y1 = sharp
+                    length, angle = conditions["blur_px"], conditions["blur_angle_deg"]
+                    box = swept_box((x0, y0, x1, y1), length, angle, w, h)
                 label = "" if box is None else yolo_line(box, w, h) + "\n"
                 (labels / f"{name}.txt").write_text(label)
                 roll, pitch = _attitude_deg(env)
