@@ -1,8 +1,10 @@
 """The shipped detector's model card: how it was made, how well it does, how fast.
 
 ``python -m detector_service.card --weights W --data D --command "..."`` picks the
-default confidence threshold on the validation split (the lowest that puts a box on
-at most 5 % of the frames without an intruder) and writes it into ``W``, evaluates the
+default confidence threshold (the lowest that puts a box on at most 5 % of the frames
+without an intruder) on the dataset's calibration split, thousands of empty frames
+(``chaser detector dataset --calib N``), or on the validation split's empty frames
+for a dataset without one, and writes it into ``W``, evaluates the
 weights on the dataset's held-out test split (and again without the edge head, if
 the weights have one), times one forward pass per resolution on one thread on a test
 frame holding a drone, and writes ``W`` with a ``.json`` suffix. The card also holds the
@@ -17,14 +19,14 @@ import argparse
 import json
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-from detector_service.data import YoloDataset
+from detector_service.data import YoloDataset, read_meta
 from detector_service.dataset import CONFIG_FILE, DatasetConfig
 from detector_service.evaluation import DISTANCE_BUCKETS, IOU_HIT, evaluate, iou
 from detector_service.model import (
@@ -44,7 +46,7 @@ THRESHOLDS = tuple(round(0.025 * i, 3) for i in range(2, 21))
 """0.05, 0.075, ..., 0.5: around the chosen threshold the detection rate moves 2-5 points
 per 0.05, so a coarser grid gives away drones to stay under the false-alarm limit."""
 MAX_FALSE_ALARM = 0.05
-"""Most negative (no-intruder) validation frames the chosen threshold may put a box on."""
+"""The share of the empty (no-intruder) frames the chosen threshold may put a box on."""
 
 
 class CardError(Exception):
@@ -66,8 +68,10 @@ def oracle_noise(evaluation: dict[str, Any]) -> OracleNoise:
 
 def threshold_sweep(
     weights: Path, data: Path, split: str = "val", thresholds: Sequence[float] = THRESHOLDS
-) -> list[dict[str, float]]:
-    """Detection rate and false-alarm rate on ``split`` at each threshold, one pass.
+) -> list[dict[str, float | None]]:
+    """Detection rate and false-alarm rate on ``split`` at each threshold, one pass
+    (a rate is None on a split without such frames: the calibration split's detection
+    rate, a split without empty frames' false alarms).
 
     The most confident box does not depend on the threshold, only whether it passes;
     so one decode at the lowest threshold tells every row.
@@ -86,24 +90,34 @@ def threshold_sweep(
             hits.append((top, hit))
         else:
             negatives.append(top)
-    rows = []
+    rows: list[dict[str, float | None]] = []
     for t in sorted(thresholds):
-        rate = np.mean([hit and conf >= t for conf, hit in hits]) if hits else float("nan")
-        alarms = np.mean([conf >= t for conf in negatives]) if negatives else 0.0
-        rows.append(
-            {"threshold": t, "detection_rate": float(rate), "false_alarm_rate": float(alarms)}
-        )
+        rate = float(np.mean([hit and conf >= t for conf, hit in hits])) if hits else None
+        alarms = float(np.mean([conf >= t for conf in negatives])) if negatives else None
+        rows.append({"threshold": t, "detection_rate": rate, "false_alarm_rate": alarms})
     return rows
 
 
+def calibration_split(data: Path) -> str:
+    """The split whose empty frames set the threshold: the calibration split when the
+    dataset has one with frames, else the validation split."""
+    meta = data / "meta" / "calib.jsonl"
+    has_calib = meta.is_file() and any(line.strip() for line in meta.open())
+    return "calib" if has_calib else "val"
+
+
 def choose_threshold(
-    rows: list[dict[str, float]], max_false_alarm: float = MAX_FALSE_ALARM
+    rows: Sequence[Mapping[str, float | None]], max_false_alarm: float = MAX_FALSE_ALARM
 ) -> float:
-    """The lowest threshold (the most detections) whose false-alarm rate is acceptable."""
+    """The lowest threshold (the most detections) whose false-alarm rate is acceptable
+    (``rows`` from ``threshold_sweep``, on a split with empty frames)."""
     for row in rows:
-        if row["false_alarm_rate"] <= max_false_alarm:
-            return row["threshold"]
-    return rows[-1]["threshold"]
+        alarms = row["false_alarm_rate"]
+        if alarms is None:
+            raise CardError("no empty frames to set the threshold on")
+        if alarms <= max_false_alarm:
+            return float(row["threshold"] or 0.0)
+    return float(rows[-1]["threshold"] or 0.0)
 
 
 def set_threshold(weights: Path, threshold: float) -> None:
@@ -163,7 +177,9 @@ def make_card(
     """The card of ``weights``; ``run_summary`` fills in for weights saved without one."""
     torch.set_num_threads(1)
     sweep = threshold_sweep(weights, data, "val")
-    set_threshold(weights, choose_threshold(sweep))
+    rule_split = calibration_split(data)
+    rule_sweep = sweep if rule_split == "val" else threshold_sweep(weights, data, rule_split)
+    set_threshold(weights, choose_threshold(rule_sweep))
     model = load_weights(weights)
     extra = weights_extra(weights)
     evaluation = evaluate(weights, data, "test")
@@ -180,12 +196,22 @@ def make_card(
         "data": str(data),
         "dataset": _dataset_config(data),
         "threshold": model.config.threshold,
+        "threshold_rule": {
+            "split": rule_split,
+            "empty_frames": _empty_frames(data, rule_split),
+            "max_false_alarm": MAX_FALSE_ALARM,
+        },
         "threshold_sweep_val": sweep,
+        **({"threshold_sweep_calib": rule_sweep} if rule_split == "calib" else {}),
         "test": evaluation,
         **_without_edge_head(weights, data, model, frames),
         "latency_ms_one_thread": latency_ms(Detector(model), frames=frames),
         "oracle_noise": oracle_noise(evaluation).model_dump(mode="json"),
     }
+
+
+def _empty_frames(data: Path, split: str) -> int:
+    return sum(not record["positive"] for record in read_meta(data, split))
 
 
 def _dataset_config(data: Path) -> dict[str, Any] | None:

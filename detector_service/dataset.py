@@ -23,15 +23,19 @@ sensor noise, JPEG artefacts, several resolutions, and frames with no intruder
 
 Output is the standard YOLO layout, so YOLOv5/YOLOv8 can train on it too::
 
-    OUT/images/{train,val,test}/NNNNNN.png
-    OUT/labels/{train,val,test}/NNNNNN.txt   # "0 xc yc w h" normalised, empty = negative
-    OUT/meta/{train,val,test}.jsonl          # the conditions of each image
+    OUT/images/{train,val,test,calib}/NNNNNN.png
+    OUT/labels/{train,val,test,calib}/NNNNNN.txt   # "0 xc yc w h" normalised, empty = negative
+    OUT/meta/{train,val,test,calib}.jsonl          # the conditions of each image
     OUT/data.yaml
     OUT/dataset.json                         # the DatasetConfig it was generated with
 
-Each split draws from its own seed stream (``[seed, split]``), so the test split
-never shares an episode with training. The same config gives the same labels and
-meta, byte for byte.
+Each split draws from its own seed stream (``[seed, n]``, ``SPLIT_STREAMS``), so the
+test split never shares an episode with training. The same config gives the same
+labels and meta, byte for byte. The ``calib`` split holds only frames without an
+intruder: the model card sets the confidence threshold on its false alarms. Why a
+split of its own: 10 % of a validation split is a few hundred empty frames, and a
+threshold chosen to box at most 5 % of 229 of them rests on 11 frames, so it moved
+with the training seed alone.
 
 ``python -m detector_service.dataset --out DIR --train N --val N --test N --seed S``
 """
@@ -41,6 +45,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 import tempfile
 import time
 from collections.abc import Sequence
@@ -57,7 +62,12 @@ from sim_server.camera import FAR_M, NEAR_M, PixelBox, pixel_box
 from sim_server.env import ChaseEnv
 from sim_server.textures import TextureBank, TextureConfig
 
-SPLITS = ("train", "val", "test")
+SPLITS = ("train", "val", "test", "calib")
+SPLIT_STREAMS = {"train": 0, "val": 1, "test": 2, "calib": 4}
+"""Split -> n of its seed stream ``[seed, n]``. Stream 3 is the texture bank's
+(``BANK_STREAM``), drawn before the calibration split existed, so adding that split
+left every other split's frames as they were."""
+BANK_STREAM = 3
 CONFIG_FILE = "dataset.json"
 """The ``DatasetConfig`` a dataset was generated with, written beside ``data.yaml``: the
 model card keeps it, so fresh frames can be drawn the way the card's were."""
@@ -70,6 +80,10 @@ LabelSource = Literal["pixels", "hull"]
 BlurLabel = Literal["swept", "sharp"]
 
 
+class DatasetConfigError(ValueError):
+    """A partial generation (``only``) whose config differs from the existing dataset's."""
+
+
 class DatasetConfig(BaseModel):
     """What to generate and how widely to randomise it."""
 
@@ -80,6 +94,12 @@ class DatasetConfig(BaseModel):
     train: int = Field(1000, ge=0, description="images in the train split")
     val: int = Field(200, ge=0, description="images in the val split")
     test: int = Field(200, ge=0, description="images in the test split")
+    calib: int = Field(
+        0,
+        ge=0,
+        description="images in the calibration split: frames without an intruder only, "
+        "on whose false alarms the model card sets the confidence threshold",
+    )
     resolutions: list[tuple[int, int]] = Field(
         [(640, 480), (320, 240), (160, 120)],
         min_length=1,
@@ -173,7 +193,11 @@ class DatasetConfig(BaseModel):
         return self
 
     def counts(self) -> dict[str, int]:
-        return {"train": self.train, "val": self.val, "test": self.test}
+        return {split: getattr(self, split) for split in SPLITS}
+
+    def negative_fraction_of(self, split: str) -> float:
+        """The calibration split is all negatives; the others draw ``negative_fraction``."""
+        return 1.0 if split == "calib" else self.negative_fraction
 
 
 # ---- labels ---------------------------------------------------------------------------
@@ -259,6 +283,7 @@ def data_yaml(out: Path) -> str:
         "train: images/train\n"
         "val: images/val\n"
         "test: images/test\n"
+        "calib: images/calib\n"
         f"nc: {len(CLASS_NAMES)}\n"
         f"names: [{names}]\n"
     )
@@ -512,6 +537,7 @@ def _generate_split(
     meta_path = out / "meta" / f"{split}.jsonl"
     meta_path.parent.mkdir(parents=True, exist_ok=True)
     resolutions = list(envs)
+    negative_fraction = cfg.negative_fraction_of(split)
     written = negatives = attempts = 0
     # Drawn once per image, kept over skipped frames, so skips do not bias the share.
     pending: bool | None = None
@@ -527,7 +553,7 @@ def _generate_split(
                 if attempts > 100 * max(count, 1):
                     raise RuntimeError(f"{split}: too few usable frames; widen the ranges")
                 if pending is None:
-                    pending = bool(rng.random() < cfg.negative_fraction)
+                    pending = bool(rng.random() < negative_fraction)
                 want_negative = pending
                 info: dict[str, Any] = {}
                 for _ in range(_integer(rng, cfg.steps_between)):
@@ -602,8 +628,21 @@ def _generate_split(
     return {"images": written, "negatives": negatives}
 
 
-def generate(config: DatasetConfig) -> dict[str, Any]:
-    """Write the dataset of ``config``; returns counts per split and the time taken."""
+def generate(config: DatasetConfig, only: Sequence[str] | None = None) -> dict[str, Any]:
+    """Write the dataset of ``config``; returns counts per split and the time taken.
+
+    ``only`` names the splits to (re)write into an existing dataset, for instance a
+    calibration split added to data that took half an hour to render. Every split
+    draws from its own stream, so they come out as a whole run would write them; the
+    rest of the config must therefore be the existing dataset's (``DatasetConfigError``
+    otherwise), and ``dataset.json`` gets the new counts.
+    """
+    names = list(SPLITS if only is None else only)
+    unknown = sorted(set(names) - set(SPLITS))
+    if unknown:
+        raise DatasetConfigError(f"only: unknown split(s) {unknown}; the splits are {SPLITS}")
+    if only is not None:
+        _check_same_dataset(config, names)
     config.out.mkdir(parents=True, exist_ok=True)
     envs = _make_envs(config)
     start = time.perf_counter()
@@ -613,11 +652,12 @@ def generate(config: DatasetConfig) -> dict[str, Any]:
     )
     try:
         bank = None
-        if scratch is not None:  # its own stream, after the splits' 0, 1, 2
-            bank_rng = np.random.default_rng([config.seed, len(SPLITS)])
+        if scratch is not None:
+            bank_rng = np.random.default_rng([config.seed, BANK_STREAM])
             bank = TextureBank(Path(scratch.name), bank_rng, config.textures)
-        for index, (split, count) in enumerate(config.counts().items()):
-            rng = np.random.default_rng([config.seed, index])
+        for split in names:
+            rng = np.random.default_rng([config.seed, SPLIT_STREAMS[split]])
+            count = config.counts()[split]
             splits[split] = _generate_split(split, count, rng, envs, config, bank)
     finally:
         for env in envs.values():
@@ -637,6 +677,25 @@ def generate(config: DatasetConfig) -> dict[str, Any]:
     }
 
 
+def _check_same_dataset(config: DatasetConfig, rewritten: Sequence[str]) -> None:
+    """Raise unless ``config.out`` holds a dataset of ``config`` but for the counts of
+    the splits about to be rewritten."""
+    path = config.out / CONFIG_FILE
+    if not path.is_file():
+        raise DatasetConfigError(f"{path}: missing; only adds splits to an existing dataset")
+    existing = DatasetConfig.model_validate_json(path.read_text())
+    update = {split: getattr(config, split) for split in rewritten} | {"out": config.out}
+    merged = existing.model_copy(update=update).model_dump(mode="json")
+    differing = sorted(
+        name for name, value in config.model_dump(mode="json").items() if merged[name] != value
+    )
+    if differing:
+        raise DatasetConfigError(
+            f"{path}: was generated with other {', '.join(differing)}; "
+            "give the same options, or write a new dataset"
+        )
+
+
 def _resolution(text: str) -> tuple[int, int]:
     w, _, h = text.lower().partition("x")
     return int(w), int(h)
@@ -648,6 +707,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--train", type=int, default=1000)
     parser.add_argument("--val", type=int, default=200)
     parser.add_argument("--test", type=int, default=200)
+    parser.add_argument(
+        "--calib",
+        type=int,
+        default=0,
+        help="frames without an intruder, on which the model card sets the threshold",
+    )
+    parser.add_argument(
+        "--only",
+        default="",
+        help="comma-separated splits to (re)write into an existing dataset of the same "
+        "options, e.g. --only calib to add a calibration split",
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument(
         "--resolutions",
@@ -682,6 +753,7 @@ def run(args: argparse.Namespace) -> int:
         train=args.train,
         val=args.val,
         test=args.test,
+        calib=args.calib,
         seed=args.seed,
         resolutions=[_resolution(r) for r in args.resolutions.split(",") if r],
         negative_fraction=args.negative_fraction,
@@ -689,7 +761,13 @@ def run(args: argparse.Namespace) -> int:
         label=args.label,
         blur_label=args.blur_label,
     )
-    print(json.dumps(generate(config), indent=2))
+    only = [name for name in args.only.split(",") if name] or None
+    try:
+        summary = generate(config, only)
+    except DatasetConfigError as exc:
+        print(f"chaser detector dataset: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps(summary, indent=2))
     return 0
 
 

@@ -15,6 +15,7 @@ from detector_service.dataset import (
     CONFIG_FILE,
     SPLITS,
     DatasetConfig,
+    DatasetConfigError,
     _motion_kernel,
     generate,
     label_box,
@@ -24,7 +25,7 @@ from detector_service.dataset import (
     yolo_line,
 )
 
-COUNTS = {"train": 14, "val": 4, "test": 4}
+COUNTS = {"train": 14, "val": 4, "test": 4, "calib": 5}
 
 
 def small_config(out: Path, seed: int = 3) -> DatasetConfig:
@@ -292,6 +293,56 @@ def test_splits_use_distinct_episodes(dataset: tuple[Path, dict[str, Any]]) -> N
     seeds = {split: {r["episode_seed"] for r in records(out, split)} for split in SPLITS}
     assert not seeds["train"] & seeds["test"]
     assert not seeds["train"] & seeds["val"]
+    assert not seeds["calib"] & (seeds["train"] | seeds["val"] | seeds["test"])
+
+
+def test_calibration_split_holds_only_empty_frames(dataset: tuple[Path, dict[str, Any]]) -> None:
+    out, summary = dataset
+    calib = records(out, "calib")
+    assert summary["splits"]["calib"] == {"images": 5, "negatives": 5}
+    assert len(calib) == 5 and not any(r["positive"] for r in calib)
+    assert {r["negative_reason"] for r in calib} <= {"removed", "occluded", "out_of_view"}
+    for r in calib:
+        assert label_of(out, r).read_text() == ""
+
+
+def test_only_adds_a_split_as_a_whole_run_writes_it(
+    dataset: tuple[Path, dict[str, Any]], tmp_path: Path
+) -> None:
+    """A calibration split added to an existing dataset is the one a whole run writes,
+    and the splits already there are untouched."""
+    out, _ = dataset
+    later = tmp_path / "later"
+    generate(small_config(later).model_copy(update={"calib": 0}))
+    before = {f: f.stat().st_mtime_ns for f in (later / "images" / "train").glob("*.png")}
+    summary = generate(small_config(later), only=["calib"])
+    assert list(summary["splits"]) == ["calib"]
+    for split in SPLITS:
+        assert (later / f"meta/{split}.jsonl").read_bytes() == (
+            out / f"meta/{split}.jsonl"
+        ).read_bytes()
+    for image in (out / "images" / "calib").glob("*.png"):
+        assert (later / "images" / "calib" / image.name).read_bytes() == image.read_bytes()
+    assert {f: f.stat().st_mtime_ns for f in before} == before
+    written = DatasetConfig.model_validate_json((later / CONFIG_FILE).read_text())
+    assert written == small_config(later)
+
+
+def test_only_refuses_a_dataset_of_other_options(
+    dataset: tuple[Path, dict[str, Any]], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out, _ = dataset
+    other = small_config(out).model_copy(update={"fog_prob": 0.1, "train": 15})
+    with pytest.raises(DatasetConfigError, match="fog_prob, train"):
+        generate(other, only=["calib"])
+    with pytest.raises(DatasetConfigError, match="unknown split"):
+        generate(small_config(out), only=["holdout"])
+    with pytest.raises(DatasetConfigError, match="missing"):
+        generate(small_config(tmp_path / "none"), only=["calib"])
+    argv = ["--out", str(tmp_path / "none"), "--calib", "2", "--only", "calib"]
+    assert main(argv) == 2
+    assert "only adds splits to an existing dataset" in capsys.readouterr().err
+    assert not (tmp_path / "none").exists()
 
 
 def test_textures_change_the_images_and_nothing_else(tmp_path: Path) -> None:
@@ -299,7 +350,7 @@ def test_textures_change_the_images_and_nothing_else(tmp_path: Path) -> None:
     outs = {}
     for prob in (0.0, 1.0):
         out = outs[prob] = tmp_path / f"textures{prob}"
-        base = small_config(out).model_copy(update={"train": 0, "test": 0, "val": 8})
+        base = small_config(out).model_copy(update={"train": 0, "test": 0, "calib": 0, "val": 8})
         generate(base.model_copy(update={"texture_prob": prob}))
     plain, textured = records(outs[0.0], "val"), records(outs[1.0], "val")
     assert [r["textured"] for r in plain] == [False] * 8

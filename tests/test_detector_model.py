@@ -11,7 +11,14 @@ import pytest
 import torch
 
 from detector_service import model as model_module
-from detector_service.card import choose_threshold, oracle_noise, set_threshold, threshold_sweep
+from detector_service.card import (
+    CardError,
+    calibration_split,
+    choose_threshold,
+    oracle_noise,
+    set_threshold,
+    threshold_sweep,
+)
 from detector_service.data import YoloDataset, read_meta
 from detector_service.dataset import DatasetConfig, generate
 from detector_service.evaluation import box_contrast, evaluate
@@ -40,7 +47,13 @@ def tiny_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("det") / "data"
     generate(
         DatasetConfig(
-            out=out, train=8, val=2, test=4, resolutions=[(320, 240)], negative_fraction=0.0
+            out=out,
+            train=8,
+            val=2,
+            test=4,
+            calib=3,
+            resolutions=[(320, 240)],
+            negative_fraction=0.0,
         )
     )
     return out
@@ -300,13 +313,33 @@ def test_threshold_is_the_lowest_with_few_false_alarms() -> None:
     assert choose_threshold(rows[:1], max_false_alarm=0.0) == 0.05  # none passes: the highest
 
 
+def test_threshold_is_set_on_val_without_a_calibration_split(tmp_path: Path) -> None:
+    (tmp_path / "meta").mkdir()
+    (tmp_path / "meta" / "val.jsonl").write_text('{"positive": false}\n')
+    assert calibration_split(tmp_path) == "val"
+    (tmp_path / "meta" / "calib.jsonl").write_text("")  # a dataset made with --calib 0
+    assert calibration_split(tmp_path) == "val"
+    (tmp_path / "meta" / "calib.jsonl").write_text('{"positive": false}\n')
+    assert calibration_split(tmp_path) == "calib"
+
+
 def test_threshold_sweep_and_set_threshold(tiny_dataset: Path, tmp_path: Path) -> None:
     path = tmp_path / "det.pt"
     torch.manual_seed(0)
     save_weights(path, CenterNet())
     rows = threshold_sweep(path, tiny_dataset, "test", thresholds=(0.005, 0.5))
     assert [r["threshold"] for r in rows] == [0.005, 0.5]
-    assert rows[1]["detection_rate"] <= rows[0]["detection_rate"]
+    low, high = rows[0]["detection_rate"], rows[1]["detection_rate"]
+    assert low is not None and high is not None and high <= low
+    assert rows[0]["false_alarm_rate"] is None  # the split has no empty frame
+    with pytest.raises(CardError, match="no empty frames"):
+        choose_threshold(rows)
+    # The calibration split: empty frames only, so false alarms and no detection rate.
+    assert calibration_split(tiny_dataset) == "calib"
+    calib = threshold_sweep(path, tiny_dataset, "calib", thresholds=(0.0, 0.5, 1.01))
+    assert [r["detection_rate"] for r in calib] == [None, None, None]
+    assert [r["false_alarm_rate"] for r in calib][::2] == [1.0, 0.0]  # all boxed, none
+    assert choose_threshold(calib, max_false_alarm=0.0) in (0.5, 1.01)
     set_threshold(path, 0.2)
     assert load_weights(path).config.threshold == 0.2
 

@@ -56,7 +56,7 @@ def fresh_frames(tmp_path_factory: pytest.TempPathFactory, card: dict) -> Path:
     out = tmp_path_factory.mktemp("fresh") / "data"
     # Drawn the way the card's split was (its dataset config: for the shipped weights,
     # textures in half the episodes), from a seed of their own.
-    fresh = {"out": out, "seed": FRESH_SEED, "train": 0, "val": 0, "test": FRESH_FRAMES}
+    fresh = {"out": out, "seed": FRESH_SEED, "train": 0, "val": 0, "test": FRESH_FRAMES, "calib": 0}
     generate(DatasetConfig.model_validate({**card["dataset"], **fresh}))
     return out
 

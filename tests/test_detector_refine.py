@@ -9,7 +9,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from detector_service.card import make_card
+from detector_service.card import THRESHOLDS, make_card
 from detector_service.data import YoloDataset
 from detector_service.dataset import DatasetConfig, generate
 from detector_service.model import (
@@ -188,7 +188,13 @@ def small_drones(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("refine") / "data"
     generate(
         DatasetConfig(
-            out=out, train=12, val=2, test=2, resolutions=[(160, 120)], negative_fraction=0.0
+            out=out,
+            train=12,
+            val=2,
+            test=2,
+            calib=2,
+            resolutions=[(160, 120)],
+            negative_fraction=0.0,
         )
     )
     return out
@@ -225,6 +231,14 @@ def test_second_stage_trains_only_the_edge_head(small_drones: Path, tmp_path: Pa
     card = make_card(out, small_drones, "two stages")
     assert card["init"] == stage_one  # the card tells both stages
     assert card["dataset"]["test"] == card["test"]["frames"]  # the data's own config
+    # The threshold is set on the calibration split's empty frames (val has none here).
+    assert card["threshold_rule"] == {"split": "calib", "empty_frames": 2, "max_false_alarm": 0.05}
+    alarms = [row["false_alarm_rate"] for row in card["threshold_sweep_calib"]]
+    passing = [
+        row["threshold"] for row in card["threshold_sweep_calib"] if row["false_alarm_rate"] <= 0.05
+    ]
+    assert card["threshold"] == (min(passing) if passing else THRESHOLDS[-1])
+    assert all(a in (0.0, 0.5, 1.0) for a in alarms)
     assert card["train"]["freeze_detector"] is True
     assert set(card["test_without_edge_head"]) >= {"detection_rate", "mean_iou", "by_resolution"}
     assert set(card["latency_ms_one_thread_without_edge_head"]) == set(
