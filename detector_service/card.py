@@ -42,9 +42,12 @@ from shared_schemas.config import OracleNoise
 
 SHIPPED_CARD = DEFAULT_WEIGHTS.with_suffix(".json")
 LATENCY_SIZES: tuple[tuple[int, int], ...] = ((160, 120), (320, 240), (640, 480))
-THRESHOLDS = tuple(round(0.025 * i, 3) for i in range(2, 21))
-"""0.05, 0.075, ..., 0.5: around the chosen threshold the detection rate moves 2-5 points
-per 0.05, so a coarser grid gives away drones to stay under the false-alarm limit."""
+THRESHOLDS = tuple(round(0.005 * i, 3) for i in range(10, 101))
+"""0.05, 0.055, ..., 0.5. Around the chosen threshold the detection rate moves about 0.7
+points per 0.01 (the shipped weights: 80.4 % at 0.3, 78.6 % at 0.325), so a coarse grid
+gives away drones to stay under the false-alarm limit; and on 4 000 calibration frames
+the false-alarm rate is known to about 0.35 points (the binomial standard error at 5 %),
+which moves the threshold by about 0.006: a finer step would resolve noise."""
 MAX_FALSE_ALARM = 0.05
 """The share of the empty (no-intruder) frames the chosen threshold may put a box on."""
 
