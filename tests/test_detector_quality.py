@@ -72,6 +72,17 @@ def test_shipped_weights_are_small_and_match_their_card(card: dict) -> None:
     assert card["dataset"]["test"] == card["test"]["frames"]  # the data it was scored on
 
 
+def test_shipped_threshold_is_set_on_the_calibration_split(card: dict) -> None:
+    """Thousands of empty frames, not the validation split's few hundred: on 229 of them
+    a second training seed moved the card's figure six points through the threshold."""
+    rule = card["threshold_rule"]
+    assert rule["split"] == "calib" and rule["empty_frames"] == card["dataset"]["calib"] >= 4000
+    sweep = card["threshold_sweep_calib"]
+    passing = [r["threshold"] for r in sweep if r["false_alarm_rate"] <= rule["max_false_alarm"]]
+    assert card["threshold"] == min(passing)
+    assert all(r["detection_rate"] is None for r in sweep)  # no drone in any of them
+
+
 def test_shipped_weights_are_trained_from_scratch_with_textures_under_an_hour(card: dict) -> None:
     """One stage (``make detector``): no ``--init`` weights, textures in the data."""
     assert card["dataset"]["texture_prob"] > 0
