@@ -19,9 +19,9 @@ import argparse
 import json
 import math
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, TypedDict
 
 import numpy as np
 import torch
@@ -53,7 +53,18 @@ MAX_FALSE_ALARM = 0.05
 
 
 class CardError(Exception):
-    """A model card that is missing or lacks the measured noise."""
+    """A model card that is missing or lacks the measured noise, or no empty frames to
+    set its threshold on."""
+
+
+class SweepRow(TypedDict):
+    """One threshold of ``threshold_sweep``: a rate is None on a split without such
+    frames (the calibration split's detection rate; a split without empty frames'
+    false alarms)."""
+
+    threshold: float
+    detection_rate: float | None
+    false_alarm_rate: float | None
 
 
 def oracle_noise(evaluation: dict[str, Any]) -> OracleNoise:
@@ -71,10 +82,8 @@ def oracle_noise(evaluation: dict[str, Any]) -> OracleNoise:
 
 def threshold_sweep(
     weights: Path, data: Path, split: str = "val", thresholds: Sequence[float] = THRESHOLDS
-) -> list[dict[str, float | None]]:
-    """Detection rate and false-alarm rate on ``split`` at each threshold, one pass
-    (a rate is None on a split without such frames: the calibration split's detection
-    rate, a split without empty frames' false alarms).
+) -> list[SweepRow]:
+    """Detection rate and false-alarm rate on ``split`` at each threshold, one pass.
 
     The most confident box does not depend on the threshold, only whether it passes;
     so one decode at the lowest threshold tells every row.
@@ -93,11 +102,11 @@ def threshold_sweep(
             hits.append((top, hit))
         else:
             negatives.append(top)
-    rows: list[dict[str, float | None]] = []
+    rows: list[SweepRow] = []
     for t in sorted(thresholds):
         rate = float(np.mean([hit and conf >= t for conf, hit in hits])) if hits else None
         alarms = float(np.mean([conf >= t for conf in negatives])) if negatives else None
-        rows.append({"threshold": t, "detection_rate": rate, "false_alarm_rate": alarms})
+        rows.append(SweepRow(threshold=t, detection_rate=rate, false_alarm_rate=alarms))
     return rows
 
 
@@ -109,9 +118,7 @@ def calibration_split(data: Path) -> str:
     return "calib" if has_calib else "val"
 
 
-def choose_threshold(
-    rows: Sequence[Mapping[str, float | None]], max_false_alarm: float = MAX_FALSE_ALARM
-) -> float:
+def choose_threshold(rows: Sequence[SweepRow], max_false_alarm: float = MAX_FALSE_ALARM) -> float:
     """The lowest threshold (the most detections) whose false-alarm rate is acceptable
     (``rows`` from ``threshold_sweep``, on a split with empty frames)."""
     for row in rows:
@@ -119,8 +126,8 @@ def choose_threshold(
         if alarms is None:
             raise CardError("no empty frames to set the threshold on")
         if alarms <= max_false_alarm:
-            return float(row["threshold"] or 0.0)
-    return float(rows[-1]["threshold"] or 0.0)
+            return row["threshold"]
+    return rows[-1]["threshold"]
 
 
 def set_threshold(weights: Path, threshold: float) -> None:

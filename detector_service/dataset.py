@@ -534,6 +534,10 @@ def _generate_split(
     images, labels = out / "images" / split, out / "labels" / split
     images.mkdir(parents=True, exist_ok=True)
     labels.mkdir(parents=True, exist_ok=True)
+    # A split written again replaces the old one whole: no frame of a larger old count
+    # may linger for a YOLO trainer to read.
+    for stale in [*images.glob("*.png"), *labels.glob("*.txt")]:
+        stale.unlink()
     meta_path = out / "meta" / f"{split}.jsonl"
     meta_path.parent.mkdir(parents=True, exist_ok=True)
     resolutions = list(envs)

@@ -326,6 +326,11 @@ def test_only_adds_a_split_as_a_whole_run_writes_it(
     assert {f: f.stat().st_mtime_ns for f in before} == before
     written = DatasetConfig.model_validate_json((later / CONFIG_FILE).read_text())
     assert written == small_config(later)
+    # Written again with fewer frames, the split holds those alone.
+    generate(small_config(later).model_copy(update={"calib": 2}), only=["calib"])
+    assert len(list((later / "images" / "calib").glob("*.png"))) == 2
+    assert len(list((later / "labels" / "calib").glob("*.txt"))) == 2
+    assert len(records(later, "calib")) == 2
 
 
 def test_only_refuses_a_dataset_of_other_options(

@@ -13,6 +13,7 @@ import torch
 from detector_service import model as model_module
 from detector_service.card import (
     CardError,
+    SweepRow,
     calibration_split,
     choose_threshold,
     oracle_noise,
@@ -303,7 +304,7 @@ def test_oracle_noise_from_an_evaluation_by_hand() -> None:
 
 
 def test_threshold_is_the_lowest_with_few_false_alarms() -> None:
-    rows = [
+    rows: list[SweepRow] = [
         {"threshold": 0.05, "detection_rate": 0.999, "false_alarm_rate": 0.2},
         {"threshold": 0.1, "detection_rate": 0.998, "false_alarm_rate": 0.04},
         {"threshold": 0.2, "detection_rate": 0.99, "false_alarm_rate": 0.0},
