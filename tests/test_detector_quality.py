@@ -36,7 +36,7 @@ CARD_MARGIN = 0.08
 rate's standard error is about 2.5 points)."""
 DETECTION_RATE_FLOOR = 0.7
 """Of the held-out frames (3-30 m, boxes 2-10 px tall, labelled with the drone's own
-pixels, textured ground in half of them): the card says 80.4 % and these frames 73.9 %,
+pixels, textured ground in half of them): the card says 80.0 % and these frames 73.4 %,
 below the issue's 99.5 % target, which these weights miss; the README says why."""
 CHASE_FLOORS = {"plain": (140, 0.7), "textured": (120, 0.65)}
 """Frames of a real 150-step chase at 320x240 that the PID, steered by the detector,
