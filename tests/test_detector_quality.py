@@ -42,8 +42,8 @@ CHASE_FLOORS = {"plain": (140, 0.7), "textured": (120, 0.65)}
 """Frames of a real 150-step chase at 320x240 that the PID, steered by the detector,
 keeps in view, and the share of them the detector's box matches, against the oracle's
 hull boxes (boxes ~5 px tall). Measured on seed 11: 144 and 76 % over plain scenery
-(76-91 % on seeds 11-13), 144 and 73 % over textured scenery (at seed 12 the PID keeps
-the drone in view in 95 of 150 frames there; at 640x480 in 135)."""
+(76-91 % on seeds 11-13), 145 and 78 % over textured scenery (at seed 12 the PID keeps
+the drone in view in 95 of 150 frames there; at 640x480 in 147)."""
 
 
 @pytest.fixture(scope="module")
