@@ -44,10 +44,11 @@ SHIPPED_CARD = DEFAULT_WEIGHTS.with_suffix(".json")
 LATENCY_SIZES: tuple[tuple[int, int], ...] = ((160, 120), (320, 240), (640, 480))
 THRESHOLDS = tuple(round(0.005 * i, 3) for i in range(10, 101))
 """0.05, 0.055, ..., 0.5. Around the chosen threshold the detection rate moves about 0.7
-points per 0.01 (the shipped weights: 80.4 % at 0.3, 78.6 % at 0.325), so a coarse grid
-gives away drones to stay under the false-alarm limit; and on 4 000 calibration frames
-the false-alarm rate is known to about 0.35 points (the binomial standard error at 5 %),
-which moves the threshold by about 0.006: a finer step would resolve noise."""
+points per 0.01 (the shipped weights on the test split: 80.4 % at 0.3, 78.6 % at 0.325),
+so a coarse grid gives away drones to stay under the false-alarm limit; and on 4 000
+calibration frames the false-alarm rate is known to about 0.35 points (the binomial
+standard error at 5 %), which moves the threshold by about 0.006: a finer step would
+resolve noise."""
 MAX_FALSE_ALARM = 0.05
 """The share of the empty (no-intruder) frames the chosen threshold may put a box on."""
 
@@ -110,17 +111,18 @@ def threshold_sweep(
     return rows
 
 
-def calibration_split(data: Path) -> str:
+def threshold_split(data: Path) -> str:
     """The split whose empty frames set the threshold: the calibration split when the
     dataset has one with frames, else the validation split."""
-    meta = data / "meta" / "calib.jsonl"
-    has_calib = meta.is_file() and any(line.strip() for line in meta.open())
+    has_calib = (data / "meta" / "calib.jsonl").is_file() and bool(read_meta(data, "calib"))
     return "calib" if has_calib else "val"
 
 
 def choose_threshold(rows: Sequence[SweepRow], max_false_alarm: float = MAX_FALSE_ALARM) -> float:
     """The lowest threshold (the most detections) whose false-alarm rate is acceptable
-    (``rows`` from ``threshold_sweep``, on a split with empty frames)."""
+    (``rows`` from ``threshold_sweep``, on a split with empty frames), else the highest."""
+    if not rows:
+        raise CardError("no thresholds to choose from")
     for row in rows:
         alarms = row["false_alarm_rate"]
         if alarms is None:
@@ -187,9 +189,11 @@ def make_card(
     """The card of ``weights``; ``run_summary`` fills in for weights saved without one."""
     torch.set_num_threads(1)
     sweep = threshold_sweep(weights, data, "val")
-    rule_split = calibration_split(data)
+    rule_split = threshold_split(data)
     rule_sweep = sweep if rule_split == "val" else threshold_sweep(weights, data, rule_split)
-    set_threshold(weights, choose_threshold(rule_sweep))
+    chosen = choose_threshold(rule_sweep)
+    set_threshold(weights, chosen)
+    alarms = next(row["false_alarm_rate"] for row in rule_sweep if row["threshold"] == chosen)
     model = load_weights(weights)
     extra = weights_extra(weights)
     evaluation = evaluate(weights, data, "test")
@@ -210,6 +214,8 @@ def make_card(
             "split": rule_split,
             "empty_frames": _empty_frames(data, rule_split),
             "max_false_alarm": MAX_FALSE_ALARM,
+            "false_alarm_rate": alarms,
+            "met": alarms is not None and alarms <= MAX_FALSE_ALARM,
         },
         "threshold_sweep_val": sweep,
         **({"threshold_sweep_calib": rule_sweep} if rule_split == "calib" else {}),
@@ -221,6 +227,7 @@ def make_card(
 
 
 def _empty_frames(data: Path, split: str) -> int:
+    """How many frames of ``split`` hold no drone: what the threshold's rule rests on."""
     return sum(not record["positive"] for record in read_meta(data, split))
 
 

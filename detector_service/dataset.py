@@ -37,7 +37,8 @@ split of its own: 10 % of a validation split is a few hundred empty frames, and 
 threshold chosen to box at most 5 % of 229 of them rests on 11 frames, so it moved
 with the training seed alone.
 
-``python -m detector_service.dataset --out DIR --train N --val N --test N --seed S``
+``python -m detector_service.dataset --out DIR --train N --val N --test N --calib N --seed S``;
+``--only calib --calib N`` adds (or rewrites) one split of an existing ``DIR``.
 """
 
 from __future__ import annotations
@@ -45,6 +46,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import shutil
 import sys
 import tempfile
 import time
@@ -62,12 +64,14 @@ from sim_server.camera import FAR_M, NEAR_M, PixelBox, pixel_box
 from sim_server.env import ChaseEnv
 from sim_server.textures import TextureBank, TextureConfig
 
-SPLITS = ("train", "val", "test", "calib")
 SPLIT_STREAMS = {"train": 0, "val": 1, "test": 2, "calib": 4}
 """Split -> n of its seed stream ``[seed, n]``. Stream 3 is the texture bank's
 (``BANK_STREAM``), drawn before the calibration split existed, so adding that split
 left every other split's frames as they were."""
+SPLITS = tuple(SPLIT_STREAMS)
 BANK_STREAM = 3
+NEGATIVES_ONLY = ("calib",)
+"""Splits of frames without an intruder alone."""
 CONFIG_FILE = "dataset.json"
 """The ``DatasetConfig`` a dataset was generated with, written beside ``data.yaml``: the
 model card keeps it, so fresh frames can be drawn the way the card's were."""
@@ -90,7 +94,7 @@ class DatasetConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     out: Path = Field(Path("data/detector"), description="output folder (YOLO layout)")
-    seed: int = Field(0, ge=0, description="root seed; split i draws from [seed, i]")
+    seed: int = Field(0, ge=0, description="root seed; each split draws from [seed, n]")
     train: int = Field(1000, ge=0, description="images in the train split")
     val: int = Field(200, ge=0, description="images in the val split")
     test: int = Field(200, ge=0, description="images in the test split")
@@ -197,7 +201,7 @@ class DatasetConfig(BaseModel):
 
     def negative_fraction_of(self, split: str) -> float:
         """The calibration split is all negatives; the others draw ``negative_fraction``."""
-        return 1.0 if split == "calib" else self.negative_fraction
+        return 1.0 if split in NEGATIVES_ONLY else self.negative_fraction
 
 
 # ---- labels ---------------------------------------------------------------------------
@@ -278,15 +282,8 @@ def read_yolo_labels(path: Path | str, width: int, height: int) -> list[PixelBox
 def data_yaml(out: Path) -> str:
     """The ``data.yaml`` YOLOv5/YOLOv8 read (written by hand: no YAML dependency)."""
     names = ", ".join(f"'{n}'" for n in CLASS_NAMES)
-    return (
-        f"path: {out.resolve()}\n"
-        "train: images/train\n"
-        "val: images/val\n"
-        "test: images/test\n"
-        "calib: images/calib\n"
-        f"nc: {len(CLASS_NAMES)}\n"
-        f"names: [{names}]\n"
-    )
+    splits = "".join(f"{split}: images/{split}\n" for split in SPLITS)
+    return f"path: {out.resolve()}\n{splits}nc: {len(CLASS_NAMES)}\nnames: [{names}]\n"
 
 
 # ---- rendering and post-processing ------------------------------------------------------
@@ -530,15 +527,14 @@ def _generate_split(
     cfg: DatasetConfig,
     bank: TextureBank | None,
 ) -> dict[str, int]:
-    out = cfg.out
-    images, labels = out / "images" / split, out / "labels" / split
-    images.mkdir(parents=True, exist_ok=True)
-    labels.mkdir(parents=True, exist_ok=True)
-    # A split written again replaces the old one whole: no frame of a larger old count
-    # may linger for a YOLO trainer to read.
-    for stale in [*images.glob("*.png"), *labels.glob("*.txt")]:
-        stale.unlink()
-    meta_path = out / "meta" / f"{split}.jsonl"
+    # Written beside the old split and swapped in when whole: a split written again
+    # keeps no frame of a larger old count, and an interrupted run leaves the old one.
+    final = _split_paths(cfg.out, split)
+    staged = _split_paths(cfg.out, split, PARTIAL_SUFFIX)
+    _remove(staged)
+    images, labels, meta_path = staged
+    images.mkdir(parents=True)
+    labels.mkdir(parents=True)
     meta_path.parent.mkdir(parents=True, exist_ok=True)
     resolutions = list(envs)
     negative_fraction = cfg.negative_fraction_of(split)
@@ -629,7 +625,30 @@ def _generate_split(
                 pending = None
                 if hidden:
                     break
+    _remove(final)
+    for path, target in zip(staged, final, strict=True):
+        path.rename(target)
     return {"images": written, "negatives": negatives}
+
+
+PARTIAL_SUFFIX = ".partial"
+
+
+def _split_paths(out: Path, split: str, suffix: str = "") -> tuple[Path, Path, Path]:
+    """A split's image folder, label folder and meta file (``suffix``: while written)."""
+    return (
+        out / "images" / f"{split}{suffix}",
+        out / "labels" / f"{split}{suffix}",
+        out / "meta" / f"{split}.jsonl{suffix}",
+    )
+
+
+def _remove(paths: Sequence[Path]) -> None:
+    for path in paths:
+        if path.is_dir():
+            shutil.rmtree(path)
+        elif path.exists():
+            path.unlink()
 
 
 def generate(config: DatasetConfig, only: Sequence[str] | None = None) -> dict[str, Any]:
@@ -639,14 +658,16 @@ def generate(config: DatasetConfig, only: Sequence[str] | None = None) -> dict[s
     calibration split added to data that took half an hour to render. Every split
     draws from its own stream, so they come out as a whole run would write them; the
     rest of the config must therefore be the existing dataset's (``DatasetConfigError``
-    otherwise), and ``dataset.json`` gets the new counts.
+    otherwise). The other splits' counts are the dataset's own, whatever ``config``
+    says, and ``dataset.json`` gets the new counts.
     """
-    names = list(SPLITS if only is None else only)
+    names = list(dict.fromkeys(SPLITS if only is None else only))
     unknown = sorted(set(names) - set(SPLITS))
-    if unknown:
-        raise DatasetConfigError(f"only: unknown split(s) {unknown}; the splits are {SPLITS}")
+    if unknown or not names:
+        named = f"unknown split(s) {unknown}" if unknown else "no split named"
+        raise DatasetConfigError(f"only: {named}; the splits are {', '.join(SPLITS)}")
     if only is not None:
-        _check_same_dataset(config, names)
+        config = _existing_with_counts(config, names)
     config.out.mkdir(parents=True, exist_ok=True)
     envs = _make_envs(config)
     start = time.perf_counter()
@@ -681,23 +702,23 @@ def generate(config: DatasetConfig, only: Sequence[str] | None = None) -> dict[s
     }
 
 
-def _check_same_dataset(config: DatasetConfig, rewritten: Sequence[str]) -> None:
-    """Raise unless ``config.out`` holds a dataset of ``config`` but for the counts of
-    the splits about to be rewritten."""
+def _existing_with_counts(config: DatasetConfig, rewritten: Sequence[str]) -> DatasetConfig:
+    """The config of the dataset in ``config.out`` with ``config``'s counts of the splits
+    about to be rewritten; raises unless every option but the counts is ``config``'s."""
     path = config.out / CONFIG_FILE
     if not path.is_file():
         raise DatasetConfigError(f"{path}: missing; only adds splits to an existing dataset")
     existing = DatasetConfig.model_validate_json(path.read_text())
     update = {split: getattr(config, split) for split in rewritten} | {"out": config.out}
-    merged = existing.model_copy(update=update).model_dump(mode="json")
-    differing = sorted(
-        name for name, value in config.model_dump(mode="json").items() if merged[name] != value
-    )
+    merged = existing.model_copy(update=update)
+    ours, theirs = config.model_dump(mode="json"), merged.model_dump(mode="json")
+    differing = sorted(name for name in ours if name not in SPLITS and ours[name] != theirs[name])
     if differing:
         raise DatasetConfigError(
             f"{path}: was generated with other {', '.join(differing)}; "
             "give the same options, or write a new dataset"
         )
+    return merged
 
 
 def _resolution(text: str) -> tuple[int, int]:
@@ -719,9 +740,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--only",
-        default="",
         help="comma-separated splits to (re)write into an existing dataset of the same "
-        "options, e.g. --only calib to add a calibration split",
+        "options, e.g. --only calib --calib 4000 to add a calibration split (the other "
+        "splits' counts are the dataset's own)",
     )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument(
@@ -765,7 +786,7 @@ def run(args: argparse.Namespace) -> int:
         label=args.label,
         blur_label=args.blur_label,
     )
-    only = [name for name in args.only.split(",") if name] or None
+    only = None if args.only is None else [n.strip() for n in args.only.split(",") if n.strip()]
     try:
         summary = generate(config, only)
     except DatasetConfigError as exc:

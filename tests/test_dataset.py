@@ -314,16 +314,21 @@ def test_only_adds_a_split_as_a_whole_run_writes_it(
     out, _ = dataset
     later = tmp_path / "later"
     generate(small_config(later).model_copy(update={"calib": 0}))
-    before = {f: f.stat().st_mtime_ns for f in (later / "images" / "train").glob("*.png")}
-    summary = generate(small_config(later), only=["calib"])
+    kept = ("data.yaml", CONFIG_FILE, "calib.jsonl")
+    others = [f for f in later.rglob("*") if f.is_file() and "calib" not in f.parts[-2]]
+    others = [f for f in others if f.name not in kept]
+    before = {f: (f.stat().st_mtime_ns, f.read_bytes()) for f in others}
+    assert len(before) > 40  # the images, labels and meta of train, val and test
+    # The other splits' counts are the dataset's own, whatever the call says.
+    asked = small_config(later).model_copy(update={"train": 99, "val": 0})
+    summary = generate(asked, only=["calib", "calib"])
     assert list(summary["splits"]) == ["calib"]
     for split in SPLITS:
-        assert (later / f"meta/{split}.jsonl").read_bytes() == (
-            out / f"meta/{split}.jsonl"
-        ).read_bytes()
+        meta = f"meta/{split}.jsonl"
+        assert (later / meta).read_bytes() == (out / meta).read_bytes()
     for image in (out / "images" / "calib").glob("*.png"):
         assert (later / "images" / "calib" / image.name).read_bytes() == image.read_bytes()
-    assert {f: f.stat().st_mtime_ns for f in before} == before
+    assert {f: (f.stat().st_mtime_ns, f.read_bytes()) for f in others} == before
     written = DatasetConfig.model_validate_json((later / CONFIG_FILE).read_text())
     assert written == small_config(later)
     # Written again with fewer frames, the split holds those alone.
@@ -333,15 +338,47 @@ def test_only_adds_a_split_as_a_whole_run_writes_it(
     assert len(records(later, "calib")) == 2
 
 
+def test_an_interrupted_split_leaves_the_old_one(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import detector_service.dataset as dataset_module
+
+    out = tmp_path / "ds"
+    config = small_config(out).model_copy(update={"train": 0, "val": 0, "test": 0, "calib": 3})
+    generate(config)
+    files = sorted(f for f in out.rglob("*") if f.is_file())
+    before = {f: f.read_bytes() for f in files}
+    real, calls = dataset_module._postprocess, []
+
+    def failing(*args: Any, **kwargs: Any) -> Any:
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt  # the run stopped halfway
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(dataset_module, "_postprocess", failing)
+    with pytest.raises(KeyboardInterrupt):
+        generate(config.model_copy(update={"calib": 5}), only=["calib"])
+    monkeypatch.setattr(dataset_module, "_postprocess", real)
+    assert (out / "images" / "calib.partial").is_dir()  # what it had written, set aside
+    assert {f: f.read_bytes() for f in files} == before  # the old split and config whole
+    generate(config.model_copy(update={"calib": 5}), only=["calib"])
+    assert len(records(out, "calib")) == 5
+    assert not list(out.rglob("*.partial"))
+
+
 def test_only_refuses_a_dataset_of_other_options(
     dataset: tuple[Path, dict[str, Any]], tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     out, _ = dataset
-    other = small_config(out).model_copy(update={"fog_prob": 0.1, "train": 15})
-    with pytest.raises(DatasetConfigError, match="fog_prob, train"):
+    other = small_config(out).model_copy(update={"fog_prob": 0.1, "night_prob": 0.2})
+    with pytest.raises(DatasetConfigError, match="other fog_prob, night_prob;"):
         generate(other, only=["calib"])
     with pytest.raises(DatasetConfigError, match="unknown split"):
         generate(small_config(out), only=["holdout"])
+    with pytest.raises(DatasetConfigError, match="no split named"):
+        generate(small_config(out), only=[])
+    assert main(["--out", str(out), "--only", " "]) == 2  # --only "": not every split
     with pytest.raises(DatasetConfigError, match="missing"):
         generate(small_config(tmp_path / "none"), only=["calib"])
     argv = ["--out", str(tmp_path / "none"), "--calib", "2", "--only", "calib"]

@@ -14,10 +14,10 @@ from detector_service import model as model_module
 from detector_service.card import (
     CardError,
     SweepRow,
-    calibration_split,
     choose_threshold,
     oracle_noise,
     set_threshold,
+    threshold_split,
     threshold_sweep,
 )
 from detector_service.data import YoloDataset, read_meta
@@ -311,17 +311,19 @@ def test_threshold_is_the_lowest_with_few_false_alarms() -> None:
     ]
     assert choose_threshold(rows) == 0.1
     assert choose_threshold(rows, max_false_alarm=0.0) == 0.2
-    assert choose_threshold(rows[:1], max_false_alarm=0.0) == 0.05  # none passes: the highest
+    assert choose_threshold(rows[:2], max_false_alarm=0.0) == 0.1  # none passes: the highest
+    with pytest.raises(CardError, match="no thresholds"):
+        choose_threshold([])
 
 
 def test_threshold_is_set_on_val_without_a_calibration_split(tmp_path: Path) -> None:
     (tmp_path / "meta").mkdir()
     (tmp_path / "meta" / "val.jsonl").write_text('{"positive": false}\n')
-    assert calibration_split(tmp_path) == "val"
+    assert threshold_split(tmp_path) == "val"
     (tmp_path / "meta" / "calib.jsonl").write_text("")  # a dataset made with --calib 0
-    assert calibration_split(tmp_path) == "val"
+    assert threshold_split(tmp_path) == "val"
     (tmp_path / "meta" / "calib.jsonl").write_text('{"positive": false}\n')
-    assert calibration_split(tmp_path) == "calib"
+    assert threshold_split(tmp_path) == "calib"
 
 
 def test_threshold_sweep_and_set_threshold(tiny_dataset: Path, tmp_path: Path) -> None:
@@ -336,11 +338,12 @@ def test_threshold_sweep_and_set_threshold(tiny_dataset: Path, tmp_path: Path) -
     with pytest.raises(CardError, match="no empty frames"):
         choose_threshold(rows)
     # The calibration split: empty frames only, so false alarms and no detection rate.
-    assert calibration_split(tiny_dataset) == "calib"
+    assert threshold_split(tiny_dataset) == "calib"
     calib = threshold_sweep(path, tiny_dataset, "calib", thresholds=(0.0, 0.5, 1.01))
     assert [r["detection_rate"] for r in calib] == [None, None, None]
     assert [r["false_alarm_rate"] for r in calib][::2] == [1.0, 0.0]  # all boxed, none
-    assert choose_threshold(calib, max_false_alarm=0.0) in (0.5, 1.01)
+    first_clean = next(r["threshold"] for r in calib if r["false_alarm_rate"] == 0.0)
+    assert choose_threshold(calib, max_false_alarm=0.0) == first_clean
     set_threshold(path, 0.2)
     assert load_weights(path).config.threshold == 0.2
 

@@ -79,7 +79,8 @@ def test_shipped_threshold_is_set_on_the_calibration_split(card: dict) -> None:
     assert rule["split"] == "calib" and rule["empty_frames"] == card["dataset"]["calib"] >= 4000
     sweep = card["threshold_sweep_calib"]
     passing = [r["threshold"] for r in sweep if r["false_alarm_rate"] <= rule["max_false_alarm"]]
-    assert card["threshold"] == min(passing)
+    assert passing and card["threshold"] == min(passing)
+    assert rule["met"] and rule["false_alarm_rate"] <= rule["max_false_alarm"]
     assert all(r["detection_rate"] is None for r in sweep)  # no drone in any of them
 
 

@@ -232,13 +232,18 @@ def test_second_stage_trains_only_the_edge_head(small_drones: Path, tmp_path: Pa
     assert card["init"] == stage_one  # the card tells both stages
     assert card["dataset"]["test"] == card["test"]["frames"]  # the data's own config
     # The threshold is set on the calibration split's empty frames (val has none here).
-    assert card["threshold_rule"] == {"split": "calib", "empty_frames": 2, "max_false_alarm": 0.05}
-    alarms = [row["false_alarm_rate"] for row in card["threshold_sweep_calib"]]
-    passing = [
-        row["threshold"] for row in card["threshold_sweep_calib"] if row["false_alarm_rate"] <= 0.05
-    ]
+    rule = card["threshold_rule"]
+    assert {k: rule[k] for k in ("split", "empty_frames", "max_false_alarm")} == {
+        "split": "calib",
+        "empty_frames": 2,
+        "max_false_alarm": 0.05,
+    }
+    sweep = {row["threshold"]: row["false_alarm_rate"] for row in card["threshold_sweep_calib"]}
+    assert set(sweep.values()) <= {0.0, 0.5, 1.0}  # two frames
+    passing = [t for t, alarms in sweep.items() if alarms <= 0.05]
     assert card["threshold"] == (min(passing) if passing else THRESHOLDS[-1])
-    assert all(a in (0.0, 0.5, 1.0) for a in alarms)
+    assert rule["false_alarm_rate"] == sweep[card["threshold"]]
+    assert rule["met"] == bool(passing)
     assert card["train"]["freeze_detector"] is True
     assert set(card["test_without_edge_head"]) >= {"detection_rate", "mean_iou", "by_resolution"}
     assert set(card["latency_ms_one_thread_without_edge_head"]) == set(
