@@ -72,6 +72,8 @@ SPLITS = tuple(SPLIT_STREAMS)
 BANK_STREAM = 3
 NEGATIVES_ONLY = ("calib",)
 """Splits of frames without an intruder alone."""
+PARTIAL_SUFFIX = ".partial"
+"""A split being written lives beside the old one under this suffix until it is whole."""
 CONFIG_FILE = "dataset.json"
 """The ``DatasetConfig`` a dataset was generated with, written beside ``data.yaml``: the
 model card keeps it, so fresh frames can be drawn the way the card's were."""
@@ -629,9 +631,6 @@ def _generate_split(
     for path, target in zip(staged, final, strict=True):
         path.rename(target)
     return {"images": written, "negatives": negatives}
-
-
-PARTIAL_SUFFIX = ".partial"
 
 
 def _split_paths(out: Path, split: str, suffix: str = "") -> tuple[Path, Path, Path]:
