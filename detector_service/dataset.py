@@ -658,15 +658,21 @@ def generate(config: DatasetConfig, only: Sequence[str] | None = None) -> dict[s
     draws from its own stream, so they come out as a whole run would write them; the
     rest of the config must therefore be the existing dataset's (``DatasetConfigError``
     otherwise). The other splits' counts are the dataset's own, whatever ``config``
-    says, and ``dataset.json`` gets the new counts.
+    says, and ``dataset.json`` gets each split's new count as it is swapped in.
     """
     names = list(dict.fromkeys(SPLITS if only is None else only))
     unknown = sorted(set(names) - set(SPLITS))
     if unknown or not names:
         named = f"unknown split(s) {unknown}" if unknown else "no split named"
         raise DatasetConfigError(f"only: {named}; the splits are {', '.join(SPLITS)}")
-    if only is not None:
-        config = _existing_with_counts(config, names)
+    # What dataset.json says is on disk, kept true split by split: an interrupted run
+    # leaves a record of the splits it swapped in, not of those it meant to write.
+    if only is None:
+        recorded = None  # a whole run replaces every split: until it ends, no one config
+        (config.out / CONFIG_FILE).unlink(missing_ok=True)
+    else:
+        recorded = _existing_config(config)
+        config = recorded.model_copy(update={split: getattr(config, split) for split in names})
     config.out.mkdir(parents=True, exist_ok=True)
     envs = _make_envs(config)
     start = time.perf_counter()
@@ -683,14 +689,16 @@ def generate(config: DatasetConfig, only: Sequence[str] | None = None) -> dict[s
             rng = np.random.default_rng([config.seed, SPLIT_STREAMS[split]])
             count = config.counts()[split]
             splits[split] = _generate_split(split, count, rng, envs, config, bank)
+            if recorded is not None:
+                recorded = recorded.model_copy(update={split: count})
+                _write_config(recorded)
     finally:
         for env in envs.values():
             env.close()
         if scratch is not None:
             scratch.cleanup()
     elapsed = time.perf_counter() - start
-    (config.out / "data.yaml").write_text(data_yaml(config.out))
-    (config.out / CONFIG_FILE).write_text(config.model_dump_json(indent=2) + "\n")
+    _write_config(config)
     total = sum(s["images"] for s in splits.values())
     return {
         "out": str(config.out),
@@ -701,23 +709,29 @@ def generate(config: DatasetConfig, only: Sequence[str] | None = None) -> dict[s
     }
 
 
-def _existing_with_counts(config: DatasetConfig, rewritten: Sequence[str]) -> DatasetConfig:
-    """The config of the dataset in ``config.out`` with ``config``'s counts of the splits
-    about to be rewritten; raises unless every option but the counts is ``config``'s."""
+def _write_config(config: DatasetConfig) -> None:
+    """``dataset.json`` and ``data.yaml`` for the splits ``config`` counts."""
+    (config.out / "data.yaml").write_text(data_yaml(config.out))
+    (config.out / CONFIG_FILE).write_text(config.model_dump_json(indent=2) + "\n")
+
+
+def _existing_config(config: DatasetConfig) -> DatasetConfig:
+    """The config of the dataset in ``config.out``, its own counts included; raises
+    unless every option but the splits' counts is ``config``'s."""
     path = config.out / CONFIG_FILE
     if not path.is_file():
         raise DatasetConfigError(f"{path}: missing; only adds splits to an existing dataset")
-    existing = DatasetConfig.model_validate_json(path.read_text())
-    update = {split: getattr(config, split) for split in rewritten} | {"out": config.out}
-    merged = existing.model_copy(update=update)
-    ours, theirs = config.model_dump(mode="json"), merged.model_dump(mode="json")
+    existing = DatasetConfig.model_validate_json(path.read_text()).model_copy(
+        update={"out": config.out}
+    )
+    ours, theirs = config.model_dump(mode="json"), existing.model_dump(mode="json")
     differing = sorted(name for name in ours if name not in SPLITS and ours[name] != theirs[name])
     if differing:
         raise DatasetConfigError(
             f"{path}: was generated with other {', '.join(differing)}; "
             "give the same options, or write a new dataset"
         )
-    return merged
+    return existing
 
 
 def _resolution(text: str) -> tuple[int, int]:

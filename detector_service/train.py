@@ -305,7 +305,8 @@ def _losses(
     keep = [n for n, v in enumerate(valid.tolist()) if v > 0]
     if keep:
         origins = batch["refine_origin"].tolist()
-        logits = model.refine_logits(features, [(n, *origins[n]) for n in keep])
+        windows = [(n, int(origins[n][0]), int(origins[n][1])) for n in keep]
+        logits = model.refine_logits(features, windows)
         edge = projection_loss(
             logits, batch["refine_cols"][keep], batch["refine_rows"][keep], valid[keep]
         )

@@ -367,6 +367,38 @@ def test_an_interrupted_split_leaves_the_old_one(
     assert not list(out.rglob("*.partial"))
 
 
+def test_the_recorded_config_says_what_is_on_disk_after_an_interruption(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Stopped in its second split, an --only run has recorded the first split's new
+    count and the second's old one; a whole run stopped halfway records no config."""
+    import detector_service.dataset as dataset_module
+
+    out = tmp_path / "ds"
+    config = small_config(out).model_copy(update={"train": 0, "val": 2, "test": 0, "calib": 2})
+    generate(config)
+    real, calls = dataset_module._postprocess, []
+
+    def failing(*args: Any, **kwargs: Any) -> Any:
+        calls.append(1)
+        if len(calls) == 5:  # the first frame of the second split
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(dataset_module, "_postprocess", failing)
+    with pytest.raises(KeyboardInterrupt):
+        generate(config.model_copy(update={"val": 4, "calib": 3}), only=["val", "calib"])
+    recorded = DatasetConfig.model_validate_json((out / CONFIG_FILE).read_text())
+    assert (recorded.val, recorded.calib) == (4, 2)
+    assert (len(records(out, "val")), len(records(out, "calib"))) == (4, 2)
+    calls.clear()
+    with pytest.raises(KeyboardInterrupt):
+        generate(config.model_copy(update={"val": 4, "calib": 3}))
+    assert not (out / CONFIG_FILE).exists()
+    with pytest.raises(DatasetConfigError, match="missing"):
+        generate(config, only=["calib"])
+
+
 def test_only_refuses_a_dataset_of_other_options(
     dataset: tuple[Path, dict[str, Any]], tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
