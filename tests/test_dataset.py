@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 from pathlib import Path
 from typing import Any
@@ -294,6 +295,22 @@ def test_splits_use_distinct_episodes(dataset: tuple[Path, dict[str, Any]]) -> N
     assert not seeds["train"] & seeds["test"]
     assert not seeds["train"] & seeds["val"]
     assert not seeds["calib"] & (seeds["train"] | seeds["val"] | seeds["test"])
+
+
+# The records of `dataset`, pinned. Every frame follows from the seed through the
+# scenes, the physics and the renderer's mask, so a change here means `make detector`
+# would no longer draw the data the model card was measured on (its calibration split,
+# rendered again by this generator, came out byte-equal): either a bug, or new data,
+# weights and card, and this digest with them.
+META_SHA256 = "4f70656eccd184edcbf041c00d61441d556dbd04a85f513e2f4ad10685217b32"
+
+
+def test_the_generator_still_draws_the_same_frames(dataset: tuple[Path, dict[str, Any]]) -> None:
+    out, _ = dataset
+    digest = hashlib.sha256()
+    for split in SPLITS:
+        digest.update((out / "meta" / f"{split}.jsonl").read_bytes())
+    assert digest.hexdigest() == META_SHA256
 
 
 def test_calibration_split_holds_only_empty_frames(dataset: tuple[Path, dict[str, Any]]) -> None:
