@@ -121,6 +121,15 @@ class DatasetConfig(BaseModel):
         description="in a motion-blurred frame, swept: the box the drone sweeps during the "
         "exposure (what the image shows); sharp: its box at mid-exposure, as if unblurred",
     )
+    supersample: int = Field(
+        1,
+        ge=1,
+        le=4,
+        description="render at this many times the width and height and average down, "
+        "as a real lens and sensor integrate over each pixel (the renderer alone takes one "
+        "sample per pixel, so a drone's thin arms come and go); labels to a fraction of a "
+        "pixel",
+    )
     hfov_deg: float = Field(80.0, ge=20.0, le=150.0, description="camera horizontal FOV")
     negative_fraction: float = Field(0.1, ge=0.0, le=1.0, description="share with no intruder")
     frames_per_episode: int = Field(6, ge=1, description="frames taken per sim episode")
@@ -300,10 +309,12 @@ def _integer(rng: np.random.Generator, r: Sequence[int]) -> int:
 
 
 def _render(
-    env: ChaseEnv, rng: np.random.Generator
+    env: ChaseEnv, rng: np.random.Generator, supersample: int = 1
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, PixelBox | None, dict[str, Any]]:
-    """RGB, metric depth, sky mask and the intruder's pixel box under a random sun."""
+    """RGB, metric depth and sky mask at ``supersample`` times the camera's size, and the
+    intruder's pixel box in the camera's pixels, under a random sun."""
     cam = env.camera
+    width, height = cam.width * supersample, cam.height * supersample
     pose = cam.pose(env.chaser.read())
     elevation = _uniform(rng, (15.0, 85.0))
     azimuth = _uniform(rng, (-180.0, 180.0))
@@ -314,8 +325,8 @@ def _render(
     ambient = _uniform(rng, (0.4, 0.8))
     diffuse = _uniform(rng, (0.3, 0.7))
     _, _, rgba, depth, seg = p.getCameraImage(
-        cam.width,
-        cam.height,
+        width,
+        height,
         cam.view_matrix(pose),
         cam.projection_matrix,
         lightDirection=direction,
@@ -327,7 +338,7 @@ def _render(
         renderer=p.ER_TINY_RENDERER,
         physicsClientId=env.world.client,
     )
-    shape = (cam.height, cam.width)
+    shape = (height, width)
     rgb = np.asarray(rgba, dtype=np.uint8).reshape(*shape, 4)[:, :, :3].copy()
     d = np.asarray(depth, dtype=np.float32).reshape(shape)
     metres = FAR_M * NEAR_M / (FAR_M - (FAR_M - NEAR_M) * d)
@@ -339,7 +350,15 @@ def _render(
         "light_ambient": round(ambient, 3),
         "light_diffuse": round(diffuse, 3),
     }
-    return rgb, metres, sky, pixel_box(segments, env.intruder.body), light
+    box = pixel_box(segments, env.intruder.body)
+    if box is not None and supersample > 1:
+        box = (
+            box[0] / supersample,
+            box[1] / supersample,
+            box[2] / supersample,
+            box[3] / supersample,
+        )
+    return rgb, metres, sky, box, light
 
 
 def _sky(rng: np.random.Generator, height: int, width: int) -> tuple[np.ndarray, list[int]]:
@@ -386,7 +405,9 @@ def _postprocess(
     rng: np.random.Generator,
     cfg: DatasetConfig,
 ) -> tuple[np.ndarray, dict[str, Any]]:
-    """Sky, exposure, haze, blur, noise and JPEG, in the order a camera sees them."""
+    """Sky, haze, exposure, blur, noise and JPEG, in the order a camera sees them; the
+    scene (sky and haze) at the render's size, the sensor's part at ``cfg.supersample``
+    times less."""
     h, w = sky.shape
     img: np.ndarray = rgb.astype(np.float32)
     gradient, zenith = _sky(rng, h, w)
@@ -402,6 +423,9 @@ def _postprocess(
         img = img * (1.0 - amount) + fog_rgb * amount
     meta["fog"] = fog
     meta["fog_visibility_m"] = round(visibility, 1) if fog else None
+    if cfg.supersample > 1:  # the light reaching each pixel: the mean over its area
+        h, w = h // cfg.supersample, w // cfg.supersample
+        img = cv2.resize(img.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA)
 
     night = bool(rng.random() < cfg.night_prob)
     gain = _uniform(rng, cfg.night_gain if night else cfg.gain)
@@ -573,17 +597,17 @@ def _generate_split(
                     if hull is not None:
                         _hide_intruder(env)
                         reason, hidden = "removed", True
-                    rgb, metres, sky, pixels, light = _render(env, rng)
+                    rgb, metres, sky, pixels, light = _render(env, rng, cfg.supersample)
                     if pixels is not None:
                         # The ray test said hidden, yet some pixels show: hide it wholly.
                         _hide_intruder(env)
                         reason, hidden = "removed", True
-                        rgb, metres, sky, pixels, light = _render(env, rng)
+                        rgb, metres, sky, pixels, light = _render(env, rng, cfg.supersample)
                     box = hull = None
                 else:
                     if hull is None:
                         continue
-                    rgb, metres, sky, pixels, light = _render(env, rng)
+                    rgb, metres, sky, pixels, light = _render(env, rng, cfg.supersample)
                     box = pixels if cfg.label == "pixels" else hull
                     if box is None or min(box[2] - box[0], box[3] - box[1]) < cfg.min_box_px:
                         continue
@@ -778,6 +802,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "or its unblurred box",
     )
     parser.add_argument(
+        "--supersample",
+        type=int,
+        default=DatasetConfig.model_fields["supersample"].default,
+        help="render at N times the width and height and average down (anti-aliasing; "
+        "the renderer's time grows as N squared)",
+    )
+    parser.add_argument(
         "--label",
         choices=("pixels", "hull"),
         default="pixels",
@@ -798,6 +829,7 @@ def run(args: argparse.Namespace) -> int:
         texture_prob=args.texture_prob,
         label=args.label,
         blur_label=args.blur_label,
+        supersample=args.supersample,
     )
     only = None if args.only is None else [n.strip() for n in args.only.split(",") if n.strip()]
     try:

@@ -492,3 +492,47 @@ def test_chaser_command_writes_the_same_dataset(tmp_path: Path) -> None:
     assert chaser_main([*argv, "--test", "1", "--resolutions", "320x240"]) == 0
     assert (out / "data.yaml").exists()
     assert len(list((out / "labels" / "train").glob("*.txt"))) == 2
+
+
+def test_supersampled_frames_are_the_mean_of_the_finer_render(tmp_path: Path) -> None:
+    """With the camera's own effects off, a supersampled frame is the render averaged
+    over each pixel's k x k samples, and the sky lies under it at the finer size."""
+    import detector_service.dataset as dataset_module
+
+    neutral = {
+        "fog_prob": 0.0,
+        "night_prob": 0.0,
+        "blur_prob": 0.0,
+        "jpeg_prob": 0.0,
+        "noise_sigma": (0.0, 0.0),
+        "gain": (1.0, 1.0),
+        "contrast": (1.0, 1.0),
+        "gamma": (1.0, 1.0),
+    }
+    config = small_config(tmp_path).model_copy(update={**neutral, "supersample": 2})
+    fine = np.random.default_rng(0).integers(0, 256, (24, 32, 3)).astype(np.uint8)
+    fine[:6] = 0  # the top rows are sky: the sky's gradient replaces them
+    sky = np.zeros((24, 32), dtype=bool)
+    sky[:6] = True
+    out, _ = dataset_module._postprocess(
+        fine, np.ones((24, 32)), sky, np.random.default_rng(1), config
+    )
+    assert out.shape == (12, 16, 3)
+    mean = fine[6:].reshape(9, 2, 16, 2, 3).astype(float).mean(axis=(1, 3))
+    assert np.abs(out[3:].astype(float) - mean).max() <= 0.5  # rounded to grey levels
+    assert out[:3].min() > 0  # sky, not the render's black
+
+
+def test_supersampled_labels_fall_on_the_finer_grid(tmp_path: Path) -> None:
+    config = small_config(tmp_path / "ss").model_copy(
+        update={"train": 8, "val": 0, "test": 0, "calib": 0, "supersample": 2}
+    )
+    generate(config)
+    boxes = [r["box_px"] for r in records(tmp_path / "ss", "train") if r["positive"]]
+    assert boxes
+    for record in records(tmp_path / "ss", "train"):
+        image = cv2.imread(str(tmp_path / "ss" / record["image"]))
+        assert image.shape[:2] == (record["height"], record["width"])
+    edges = np.array(boxes).ravel()
+    assert np.allclose(edges * 2, np.rint(edges * 2))  # halves of a pixel
+    assert not np.allclose(edges, np.rint(edges))  # and not always whole ones
