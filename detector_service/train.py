@@ -407,8 +407,8 @@ def _architecture(
     return config.model_copy(update=update) if update else config
 
 
-def run(args: argparse.Namespace) -> int:
-    config = TrainDetectorConfig(
+def _config_of(args: argparse.Namespace) -> TrainDetectorConfig:
+    return TrainDetectorConfig(
         data=args.data,
         out=args.out,
         epochs=args.epochs,
@@ -430,6 +430,14 @@ def run(args: argparse.Namespace) -> int:
         model=_architecture(args.init, args.refine_channels, args.channels),
         evaluate_val=args.eval_split != "val",  # evaluated below, not twice
     )
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        config = _config_of(args)
+    except ValueError as exc:  # pydantic's ValidationError among them
+        print(f"chaser detector train: {exc}", file=sys.stderr)
+        return 2
     summary = train(config)
     summary.pop("step_losses")
     if (config.data / "meta" / f"{args.eval_split}.jsonl").is_file():

@@ -494,6 +494,22 @@ def test_chaser_command_writes_the_same_dataset(tmp_path: Path) -> None:
     assert len(list((out / "labels" / "train").glob("*.txt"))) == 2
 
 
+@pytest.mark.parametrize(
+    ("flags", "named"),
+    [
+        (["--supersample", "5"], "supersample"),
+        (["--negative-fraction", "3"], "negative_fraction"),
+        (["--resolutions", "320x"], "'320x' is not WIDTHxHEIGHT"),
+    ],
+)
+def test_bad_options_are_refused_by_name(
+    flags: list[str], named: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(["--out", str(tmp_path / "ds"), *flags]) == 2
+    assert named in capsys.readouterr().err
+    assert not (tmp_path / "ds").exists()
+
+
 def test_supersampled_frames_are_the_mean_of_the_finer_render(tmp_path: Path) -> None:
     """With the camera's own effects off, a supersampled frame is the render averaged
     over each pixel's k x k samples, and the sky lies under it at the finer size."""
@@ -515,7 +531,7 @@ def test_supersampled_frames_are_the_mean_of_the_finer_render(tmp_path: Path) ->
     sky = np.zeros((24, 32), dtype=bool)
     sky[:6] = True
     out, _ = dataset_module._postprocess(
-        fine, np.ones((24, 32)), sky, np.random.default_rng(1), config
+        fine, np.ones((24, 32)), sky, np.random.default_rng(1), config, supersample=2
     )
     assert out.shape == (12, 16, 3)
     mean = fine[6:].reshape(9, 2, 16, 2, 3).astype(float).mean(axis=(1, 3))
@@ -536,3 +552,29 @@ def test_supersampled_labels_fall_on_the_finer_grid(tmp_path: Path) -> None:
     edges = np.array(boxes).ravel()
     assert np.allclose(edges * 2, np.rint(edges * 2))  # halves of a pixel
     assert not np.allclose(edges, np.rint(edges))  # and not always whole ones
+
+
+def test_a_share_of_supersampled_episodes_keeps_the_episodes(tmp_path: Path) -> None:
+    """Whether an episode is supersampled draws from the episode's own stream: at a share
+    of 0 the frames are those of one sample a pixel, and at a half both kinds come."""
+    base = small_config(tmp_path).model_copy(
+        update={"train": 12, "val": 0, "test": 0, "calib": 0, "negative_fraction": 0.0}
+    )
+    outs = {}
+    for name, update in {
+        "one": {},
+        "none": {"supersample": 2, "supersample_prob": 0.0},
+        "half": {"supersample": 2, "supersample_prob": 0.5},
+    }.items():
+        outs[name] = tmp_path / name
+        generate(base.model_copy(update={**update, "out": outs[name]}))
+    one, none, half = (records(outs[n], "train") for n in ("one", "none", "half"))
+    assert [r["supersample"] for r in none] == [1] * 12
+    assert [{k: v for k, v in r.items() if k != "supersample"} for r in none] == one
+    for image in (outs["one"] / "images" / "train").glob("*.png"):
+        assert (outs["none"] / "images" / "train" / image.name).read_bytes() == image.read_bytes()
+    factors = {r["episode_seed"]: r["supersample"] for r in half}
+    assert set(factors.values()) == {1, 2}
+    for r in half:  # one sample a pixel: whole-pixel labels
+        if r["supersample"] == 1 and r["box_px"] is not None:
+            assert r["box_px"] == [float(round(v)) for v in r["box_px"]]

@@ -392,7 +392,9 @@ def test_compiled_graphs_give_the_eager_boxes_per_frame_size(
     assert not eager.graphs
 
 
-def test_train_cli_sets_the_backbone_widths(tiny_dataset: Path, tmp_path: Path) -> None:
+def test_train_cli_sets_the_backbone_widths(
+    tiny_dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     out = tmp_path / "wide.pt"
     common = ["--data", str(tiny_dataset), "--epochs", "1", "--max-steps", "1", "--batch", "4"]
     assert train_main([*common, "--out", str(out), "--channels", "4,8,12,24"]) == 0
@@ -400,6 +402,10 @@ def test_train_cli_sets_the_backbone_widths(tiny_dataset: Path, tmp_path: Path) 
     with pytest.raises(SystemExit) as refused:
         train_main([*common, "--out", str(tmp_path / "bad.pt"), "--channels", "8,16"])
     assert refused.value.code == 2
+    # A value out of its range is refused by name, before any training.
+    assert train_main([*common, "--out", str(tmp_path / "lr.pt"), "--lr", "-1"]) == 2
+    assert "lr\n  Input should be greater than 0" in capsys.readouterr().err
+    assert not (tmp_path / "lr.pt").exists()
     # Fine-tuning at other widths than the init weights' is refused by name, not by torch.
     with pytest.raises(DetectorError, match="other widths"):
         train_main(
