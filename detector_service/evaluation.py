@@ -38,6 +38,17 @@ IOU_HIT = 0.5
 """SPEC §2: a frame counts as detected when the best box overlaps the truth this much."""
 
 
+CONDITIONS = (
+    ("fog", "fog", "clear"),
+    ("night", "night", "day"),
+    ("textured", "textured", "plain"),
+    ("blur", "blurred", "sharp"),
+    ("jpeg_quality", "jpeg", "raw"),
+)
+"""``by_condition``'s pairs of buckets: the meta field that sorts a frame, and the
+bucket's name when it is set and when not."""
+
+
 def iou(a: Box, b: Box) -> float:
     ix = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
     iy = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
@@ -159,7 +170,8 @@ def evaluate(
     * ``by_box_size`` (the true box's longer side: under 4, 4-8, 8-16, 16+ px),
       ``by_contrast`` (``box_contrast`` of the first true box: under 3, 3-10, 10+ sd),
       ``by_distance`` (0-10, 10-20, 20+ m) and ``by_condition`` (fog / clear,
-      night / day, textured / plain ground and walls) and ``by_resolution`` (WxH),
+      night / day, textured / plain ground and walls, motion-blurred / sharp, JPEG /
+      raw) and ``by_resolution`` (WxH),
       each with the same keys;
       ``negative_false_alarm_rate`` is the share of empty frames with any box;
     * ``vs_hull``: the same scores against the oracle's hull boxes (``hull_box_px`` in
@@ -175,9 +187,7 @@ def evaluate(
     by_distance = {name: _Tally() for name, _, _ in DISTANCE_BUCKETS}
     by_box_size = {name: _Tally() for name, _, _ in SIZE_BUCKETS}
     by_contrast = {name: _Tally() for name, _, _ in CONTRAST_BUCKETS}
-    by_condition = {
-        name: _Tally() for name in ("fog", "clear", "night", "day", "textured", "plain")
-    }
+    by_condition = {name: _Tally() for _, yes, no in CONDITIONS for name in (yes, no)}
     by_resolution: dict[str, _Tally] = {}
     hull_overall = _Tally()
     hull_by_resolution: dict[str, _Tally] = {}
@@ -199,9 +209,8 @@ def evaluate(
             contrast_bucket = _bucket(box_contrast(image, truths[0]), CONTRAST_BUCKETS)
             assert contrast_bucket is not None
             by_contrast[contrast_bucket].add(truths, dets)
-        by_condition["fog" if record.get("fog") else "clear"].add(truths, dets)
-        by_condition["night" if record.get("night") else "day"].add(truths, dets)
-        by_condition["textured" if record.get("textured") else "plain"].add(truths, dets)
+        for field, yes, no in CONDITIONS:
+            by_condition[yes if record.get(field) else no].add(truths, dets)
         size = f"{record['width']}x{record['height']}"
         by_resolution.setdefault(size, _Tally()).add(truths, dets)
         hull = record.get("hull_box_px")

@@ -264,10 +264,17 @@ def test_tiny_training_and_evaluation(tiny_dataset: Path, tmp_path: Path) -> Non
     assert report["visible_frames"] == 4
     assert report["detection_rate"] is not None
     assert set(report["by_distance"]) == {"0-10m", "10-20m", "20m+"}
-    assert set(report["by_condition"]) == {"fog", "clear", "night", "day", "textured", "plain"}
-    textured = sum(bool(r["textured"]) for r in read_meta(tiny_dataset, "test"))
-    assert report["by_condition"]["textured"]["frames"] == textured
-    assert report["by_condition"]["plain"]["frames"] == 4 - textured
+    conditions = {"fog", "clear", "night", "day", "textured", "plain"}
+    assert set(report["by_condition"]) == conditions | {"blurred", "sharp", "jpeg", "raw"}
+    meta = read_meta(tiny_dataset, "test")
+    for flag, (yes, no) in {
+        "textured": ("textured", "plain"),
+        "blur": ("blurred", "sharp"),
+        "jpeg_quality": ("jpeg", "raw"),
+    }.items():
+        count = sum(bool(r[flag]) for r in meta)
+        assert report["by_condition"][yes]["frames"] == count, flag
+        assert report["by_condition"][no]["frames"] == 4 - count, flag
     assert sum(v["frames"] for v in report["by_distance"].values()) == 4
     assert set(report["by_box_size"]) == {"<4px", "4-8px", "8-16px", "16px+"}
     assert sum(v["visible_frames"] for v in report["by_box_size"].values()) == 4
