@@ -299,9 +299,9 @@ def test_splits_use_distinct_episodes(dataset: tuple[Path, dict[str, Any]]) -> N
 
 # The records of `dataset`, pinned. Every frame follows from the seed through the
 # scenes, the physics and the renderer's mask, so a change here means `make detector`
-# would no longer draw the data the model card was measured on (its calibration split,
-# rendered again by this generator, came out byte-equal): either a bug, or new data,
-# weights and card, and this digest with them.
+# would no longer draw the data the model card was measured on (rendered again by this
+# generator, its calibration split came out byte-equal and its test split scores the
+# card exactly): either a bug, or new data, weights and card, and this digest with them.
 META_SHA256 = "4f70656eccd184edcbf041c00d61441d556dbd04a85f513e2f4ad10685217b32"
 
 
