@@ -23,6 +23,13 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
 
     add_train_arguments(train)
     train.set_defaults(func=_train)
+    evaluate = sub.add_parser(
+        "evaluate", help="score weights on a split: detection rate and its breakdowns, as JSON"
+    )
+    from detector_service.evaluation import add_arguments as add_evaluate_arguments
+
+    add_evaluate_arguments(evaluate)
+    evaluate.set_defaults(func=_evaluate)
 
     from detector_service.settings import DEFAULT_PORT, DetectorServerSettings
 
@@ -74,6 +81,12 @@ def _dataset(args: argparse.Namespace) -> int:
 
 def _train(args: argparse.Namespace) -> int:
     from detector_service.train import run
+
+    return run(args)
+
+
+def _evaluate(args: argparse.Namespace) -> int:
+    from detector_service.evaluation import run
 
     return run(args)
 

@@ -1,10 +1,19 @@
 """How well a detector's weights find the drone on one split: SPEC §2's detection rate,
-precision, recall and mean IoU, with the breakdowns of the model card."""
+precision, recall and mean IoU, with the breakdowns of the model card.
+
+``chaser detector evaluate --data D [--weights W] [--split test] [--threshold T]``
+prints the whole report as JSON: every figure of the card and the README's tables of
+the detector comes from it (or from the card, which calls ``evaluate``).
+"""
 
 from __future__ import annotations
 
+import argparse
+import json
 import math
+import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -12,8 +21,9 @@ import numpy as np
 import torch
 
 from detector_service.data import YoloDataset
-from detector_service.model import Detection, Detector, load_weights
+from detector_service.model import Detection, Detector, DetectorError, load_weights
 from detector_service.refine import Box
+from detector_service.settings import DEFAULT_WEIGHTS
 
 DISTANCE_BUCKETS: tuple[tuple[str, float, float], ...] = (
     ("0-10m", 0.0, 10.0),
@@ -47,6 +57,12 @@ CONDITIONS = (
 )
 """``by_condition``'s pairs of buckets: the meta field that sorts a frame, and the
 bucket's name when it is set and when not."""
+
+MISS_KINDS = ("found", "misfit", "elsewhere", "below_threshold", "no_box")
+"""What became of a visible drone (``miss_kind``), each pointing at a different fix:
+found; boxed on the drone but at IoU under 0.5 (localisation); a box elsewhere outranks
+it (a false alarm wins); boxed well but below the threshold (confidence); and none of the
+decoded peaks, even below the threshold, so much as touches it (the drone is not seen)."""
 
 
 def iou(a: Box, b: Box) -> float:
@@ -91,6 +107,28 @@ def box_contrast(image_rgb: np.ndarray, box: Box, ring: int = CONTRAST_RING_PX) 
     return float(np.max(np.abs(pixels - around.mean())) / max(float(around.std()), 1.0))
 
 
+def miss_kind(truths: list[Box], dets: list[Detection], candidates: list[Detection]) -> str:
+    """One of ``MISS_KINDS`` for a frame with a drone: ``dets`` are the boxes above the
+    threshold, ``candidates`` every decoded peak (the ``top_k`` best, at any
+    confidence), both best first.
+
+    The env takes the best box above the threshold, so that box decides the frame;
+    when there is none, the most confident candidate touching the drone says whether a
+    lower threshold would have found it.
+    """
+
+    def best_iou(d: Detection) -> float:
+        return max(iou(d.box(), t) for t in truths)
+
+    if dets:
+        score = best_iou(dets[0])
+        return "found" if score >= IOU_HIT else "misfit" if score > 0.0 else "elsewhere"
+    touching = [score for score in map(best_iou, candidates) if score > 0.0]
+    if not touching:
+        return "no_box"
+    return "below_threshold" if touching[0] >= IOU_HIT else "misfit"
+
+
 def _ratio(num: float, den: float) -> float | None:
     return num / den if den > 0 else None
 
@@ -103,8 +141,10 @@ class _Tally:
         self.tp = self.fp = self.fn = 0
         self.iou_sum = 0.0
         self.edge_errors: list[tuple[float, float, float, float]] = []
+        self.misses = dict.fromkeys(MISS_KINDS, 0)
 
-    def add(self, truths: list[Box], dets: list[Detection]) -> None:
+    def add(self, truths: list[Box], dets: list[Detection], candidates: list[Detection]) -> None:
+        """One frame: its true boxes, its boxes above the threshold, every decoded peak."""
         self.frames += 1
         # Greedy matching, best confidence first (dets arrive sorted), for P/R.
         unmatched = list(truths)
@@ -119,6 +159,7 @@ class _Tally:
         if truths:
             # The env takes the best box: the rate and IoU judge the top detection.
             self.visible += 1
+            self.misses[miss_kind(truths, dets, candidates)] += 1
             scores = [iou(dets[0].box(), t) for t in truths] if dets else [0.0]
             best = max(scores)
             self.iou_sum += best
@@ -137,6 +178,7 @@ class _Tally:
             "recall": _ratio(self.tp, self.tp + self.fn),
             "mean_iou": _ratio(self.iou_sum, self.visible),
             "detection_rate": _ratio(self.hits, self.visible),
+            "misses": dict(self.misses),
             "edge_jitter": float(np.sqrt(np.mean(errors**2))) if errors.size else None,
         }
 
@@ -174,6 +216,8 @@ def evaluate(
       raw) and ``by_resolution`` (WxH),
       each with the same keys;
       ``negative_false_alarm_rate`` is the share of empty frames with any box;
+    * ``misses``: the visible frames counted by ``miss_kind``, ``found`` among them
+      (so ``found`` over ``visible_frames`` is the detection rate), in every breakdown;
     * ``vs_hull``: the same scores against the oracle's hull boxes (``hull_box_px`` in
       the meta) instead of the labels, overall and by resolution: what the sim's
       ``detector`` mode compares against, where the labels are the drone's pixels.
@@ -192,38 +236,42 @@ def evaluate(
     hull_overall = _Tally()
     hull_by_resolution: dict[str, _Tally] = {}
     negatives = false_alarms = 0
+    t = detector.config.threshold if threshold is None else threshold
     start = time.perf_counter()
     for i, record in enumerate(data.records):
         truths = data.boxes(i)
         image = data.image(i)
-        dets = detector.detect(image, threshold)
-        overall.add(truths, dets)
+        # Every decoded peak once; those reaching the threshold are what detect(image, t)
+        # returns (the same comparison, the same order).
+        candidates = detector.detect(image, 0.0)
+        dets = [d for d in candidates if d.confidence >= t]
+        overall.add(truths, dets, candidates)
         bucket = _bucket(record.get("distance_m"), DISTANCE_BUCKETS) if truths else None
         if bucket is not None:
-            by_distance[bucket].add(truths, dets)
+            by_distance[bucket].add(truths, dets, candidates)
         if truths:
             longest = max(max(t[2] - t[0], t[3] - t[1]) for t in truths)
             size_bucket = _bucket(longest, SIZE_BUCKETS)
             assert size_bucket is not None  # the buckets cover 0..inf
-            by_box_size[size_bucket].add(truths, dets)
+            by_box_size[size_bucket].add(truths, dets, candidates)
             contrast_bucket = _bucket(box_contrast(image, truths[0]), CONTRAST_BUCKETS)
             assert contrast_bucket is not None
-            by_contrast[contrast_bucket].add(truths, dets)
+            by_contrast[contrast_bucket].add(truths, dets, candidates)
         for field, yes, no in CONDITIONS:
-            by_condition[yes if record.get(field) else no].add(truths, dets)
+            by_condition[yes if record.get(field) else no].add(truths, dets, candidates)
         size = f"{record['width']}x{record['height']}"
-        by_resolution.setdefault(size, _Tally()).add(truths, dets)
+        by_resolution.setdefault(size, _Tally()).add(truths, dets, candidates)
         hull = record.get("hull_box_px")
         hull_truths = [tuple(hull)] if hull is not None else []
-        hull_overall.add(hull_truths, dets)
-        hull_by_resolution.setdefault(size, _Tally()).add(hull_truths, dets)
+        hull_overall.add(hull_truths, dets, candidates)
+        hull_by_resolution.setdefault(size, _Tally()).add(hull_truths, dets, candidates)
         if not truths:
             negatives += 1
             false_alarms += bool(dets)
     seconds = time.perf_counter() - start
     return {
         "split": split,
-        "threshold": detector.config.threshold if threshold is None else threshold,
+        "threshold": t,
         **overall.result(),
         "negative_frames": negatives,
         "negative_false_alarm_rate": _ratio(false_alarms, negatives),
@@ -238,3 +286,59 @@ def evaluate(
         },
         "ms_per_frame": round(1000 * seconds / max(len(data), 1), 3),
     }
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The flags of ``chaser detector evaluate`` (and ``python -m detector_service.evaluation``)."""
+    parser.add_argument("--data", type=Path, required=True, help="dataset folder")
+    parser.add_argument(
+        "--weights", type=Path, default=DEFAULT_WEIGHTS, help="default: the shipped weights"
+    )
+    parser.add_argument("--split", default="test", help="train, val, test or calib")
+    parser.add_argument(
+        "--threshold", type=float, default=None, help="confidence, 0-1 (default: the weights' own)"
+    )
+    parser.add_argument("--threads", type=int, default=1, help="torch threads")
+    parser.add_argument(
+        "--no-edge-head",
+        dest="edge_head",
+        action="store_false",
+        help="score the regressed boxes unsnapped",
+    )
+    parser.add_argument("--out", type=Path, default=None, help="also write the JSON here")
+
+
+def run(args: argparse.Namespace) -> int:
+    problem = None
+    if args.threshold is not None and not 0.0 <= args.threshold <= 1.0:
+        problem = f"threshold: {args.threshold} is not in 0-1"
+    elif args.threads < 1:
+        problem = f"threads: {args.threads} is not a positive count"
+    if problem is None:
+        try:
+            report = evaluate(
+                args.weights, args.data, args.split, args.threshold, args.threads, args.edge_head
+            )
+        except DetectorError as exc:  # unreadable weights, a split that is not there
+            problem = str(exc)
+    if problem is not None:
+        print(f"chaser detector evaluate: {problem}", file=sys.stderr)
+        return 2
+    text = json.dumps(report, indent=2)
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(text + "\n")
+    print(text)
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m detector_service.evaluation", description=__doc__.split("\n")[0]
+    )
+    add_arguments(parser)
+    return run(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

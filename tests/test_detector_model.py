@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 import shutil
 from pathlib import Path
@@ -22,10 +23,12 @@ from detector_service.card import (
 )
 from detector_service.data import YoloDataset, read_meta
 from detector_service.dataset import DatasetConfig, generate
-from detector_service.evaluation import box_contrast, evaluate
+from detector_service.evaluation import MISS_KINDS, box_contrast, evaluate, miss_kind
+from detector_service.evaluation import main as evaluate_main
 from detector_service.loss import detection_loss, make_targets
 from detector_service.model import (
     CenterNet,
+    Detection,
     Detector,
     DetectorConfig,
     DetectorError,
@@ -280,6 +283,52 @@ def test_tiny_training_and_evaluation(tiny_dataset: Path, tmp_path: Path) -> Non
     assert sum(v["visible_frames"] for v in report["by_box_size"].values()) == 4
     assert set(report["by_contrast"]) == {"<3sd", "3-10sd", "10sd+"}
     assert sum(v["visible_frames"] for v in report["by_contrast"].values()) == 4
+    assert set(report["misses"]) == set(MISS_KINDS)
+    assert sum(report["misses"].values()) == 4
+    assert report["misses"]["found"] == round(report["detection_rate"] * 4)
+    for kind in MISS_KINDS:  # each breakdown counts every visible frame once
+        by_contrast = [v["misses"][kind] for v in report["by_contrast"].values()]
+        assert sum(by_contrast) == report["misses"][kind]
+
+
+def test_each_kind_of_miss_by_hand() -> None:
+    truth = [(10.0, 10.0, 20.0, 20.0)]
+    on = Detection(10.0, 10.0, 20.0, 19.0, 0.9)  # IoU 0.9
+    beside = Detection(15.0, 10.0, 25.0, 20.0, 0.9)  # IoU 1/3
+    away = Detection(50.0, 50.0, 60.0, 60.0, 0.9)
+    faint_on = Detection(10.0, 10.0, 20.0, 19.0, 0.1)
+    faint_beside = Detection(15.0, 10.0, 25.0, 20.0, 0.1)
+    faint_away = Detection(50.0, 50.0, 60.0, 60.0, 0.2)
+    assert miss_kind(truth, [on, away], [on, away]) == "found"
+    assert miss_kind(truth, [beside, on], [beside, on]) == "misfit"  # the best box decides
+    assert miss_kind(truth, [away, on], [away, on]) == "elsewhere"
+    assert miss_kind(truth, [], [faint_away, faint_on]) == "below_threshold"
+    assert miss_kind(truth, [], [faint_away, faint_beside, faint_on]) == "misfit"
+    assert miss_kind(truth, [], [faint_away]) == "no_box"
+    assert miss_kind(truth, [], []) == "no_box"
+    two = [(10.0, 10.0, 20.0, 20.0), (100.0, 10.0, 110.0, 20.0)]
+    assert miss_kind(two, [Detection(100.0, 10.0, 110.0, 20.0, 0.9)], []) == "found"
+
+
+def test_the_evaluate_command_prints_and_writes_the_report(
+    tiny_dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "report" / "test.json"
+    args = ["--data", str(tiny_dataset), "--threshold", "0.2", "--out", str(out)]
+    assert evaluate_main(args) == 0
+    printed = json.loads(capsys.readouterr().out)
+    assert printed == json.loads(out.read_text())
+    assert printed["split"] == "test" and printed["threshold"] == 0.2
+    assert printed["visible_frames"] == 4
+    assert printed == evaluate(DEFAULT_WEIGHTS, tiny_dataset, "test", 0.2, 1) | {
+        "ms_per_frame": printed["ms_per_frame"]
+    }
+    assert evaluate_main([*args[:2], "--threshold", "1.5"]) == 2
+    assert "threshold: 1.5" in capsys.readouterr().err
+    assert evaluate_main([*args[:2], "--split", "nope"]) == 2
+    assert "nope.jsonl: missing" in capsys.readouterr().err
+    assert evaluate_main([*args[:2], "--weights", str(tmp_path / "none.pt")]) == 2
+    assert "no such weights file" in capsys.readouterr().err
 
 
 def test_box_contrast_tells_a_drone_from_noise() -> None:
