@@ -27,7 +27,7 @@ import numpy as np
 import torch
 
 from detector_service.data import YoloDataset, read_meta
-from detector_service.dataset import CONFIG_FILE, DatasetConfig
+from detector_service.dataset import CONFIG_FILE, DIGESTS_FILE, DatasetConfig
 from detector_service.evaluation import DISTANCE_BUCKETS, IOU_HIT, evaluate, iou
 from detector_service.model import (
     CenterNet,
@@ -209,6 +209,7 @@ def make_card(
         "init": extra.get("init"),
         "data": str(data),
         "dataset": _dataset_config(data),
+        "dataset_digests": _dataset_digests(data),
         "threshold": model.config.threshold,
         "threshold_rule": {
             "split": rule_split,
@@ -240,6 +241,14 @@ def _dataset_config(data: Path) -> dict[str, Any] | None:
         if path.is_file()
         else None
     )
+
+
+def _dataset_digests(data: Path) -> dict[str, Any] | None:
+    """Each split's digests as ``data`` records them (None for data made before datasets
+    recorded them): the split that rendered the same here renders the same elsewhere."""
+    path = data / DIGESTS_FILE
+    digests: dict[str, Any] | None = json.loads(path.read_text()) if path.is_file() else None
+    return digests
 
 
 def _without_edge_head(

@@ -44,6 +44,7 @@ with the training seed alone.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import math
 import shutil
@@ -77,6 +78,9 @@ PARTIAL_SUFFIX = ".partial"
 CONFIG_FILE = "dataset.json"
 """The ``DatasetConfig`` a dataset was generated with, written beside ``data.yaml``: the
 model card keeps it, so fresh frames can be drawn the way the card's were."""
+DIGESTS_FILE = "digests.json"
+"""Each split's SHA-256 digests (``split_digest``), written with ``dataset.json``: how a
+user checks that the data they rendered is the data a model card was measured on."""
 CLASS_NAMES = ("drone",)
 HIDDEN_Z_M = -100.0
 """Where a negative frame parks the intruder: under the ground, out of every view."""
@@ -715,6 +719,7 @@ def generate(config: DatasetConfig, only: Sequence[str] | None = None) -> dict[s
     if only is None:
         recorded = None  # a whole run replaces every split: until it ends, no one config
         (config.out / CONFIG_FILE).unlink(missing_ok=True)
+        (config.out / DIGESTS_FILE).unlink(missing_ok=True)
     else:
         recorded = _existing_config(config)
         config = recorded.model_copy(update={split: getattr(config, split) for split in names})
@@ -722,6 +727,7 @@ def generate(config: DatasetConfig, only: Sequence[str] | None = None) -> dict[s
     envs = _make_envs(config)
     start = time.perf_counter()
     splits: dict[str, dict[str, int]] = {}
+    digests: dict[str, dict[str, Any]] = {}
     scratch = (
         tempfile.TemporaryDirectory(prefix="chaser-textures-") if config.texture_prob else None
     )
@@ -736,14 +742,15 @@ def generate(config: DatasetConfig, only: Sequence[str] | None = None) -> dict[s
             splits[split] = _generate_split(split, count, rng, envs, config, bank)
             if recorded is not None:
                 recorded = recorded.model_copy(update={split: count})
-                _write_config(recorded)
+                digests = _write_config(recorded)
     finally:
         for env in envs.values():
             env.close()
         if scratch is not None:
             scratch.cleanup()
     elapsed = time.perf_counter() - start
-    _write_config(config)
+    if recorded is None:
+        digests = _write_config(config)
     total = sum(s["images"] for s in splits.values())
     return {
         "out": str(config.out),
@@ -751,13 +758,44 @@ def generate(config: DatasetConfig, only: Sequence[str] | None = None) -> dict[s
         "splits": splits,
         "seconds": round(elapsed, 3),
         "images_per_s": round(total / elapsed, 2) if elapsed > 0 else None,
+        "digests": digests,
     }
 
 
-def _write_config(config: DatasetConfig) -> None:
-    """``dataset.json`` and ``data.yaml`` for the splits ``config`` counts."""
+def split_digest(out: Path, split: str) -> dict[str, Any]:
+    """A split's frame count and two SHA-256 digests: of its records (the meta file and
+    every label file, each with its name) and of its image files.
+
+    The records follow from the seed through the scenes, the physics and the renderer's
+    mask; the images also from the rasteriser's arithmetic and the PNG and JPEG
+    encoders, so they are the first to differ under other library versions.
+    """
+    images, labels, meta = _split_paths(out, split)
+    records, pictures = hashlib.sha256(meta.read_bytes()), hashlib.sha256()
+    for digest, folder in ((records, labels), (pictures, images)):
+        for path in sorted(folder.iterdir()):
+            content = path.read_bytes()
+            digest.update(f"{path.name}\0{len(content)}\0".encode() + content)
+    frames = sum(1 for line in meta.read_text().splitlines() if line.strip())
+    return {
+        "frames": frames,
+        "records_sha256": records.hexdigest(),
+        "images_sha256": pictures.hexdigest(),
+    }
+
+
+def _write_config(config: DatasetConfig) -> dict[str, dict[str, Any]]:
+    """``dataset.json``, ``data.yaml`` and ``digests.json`` for the splits ``config``
+    counts; returns the digests."""
     (config.out / "data.yaml").write_text(data_yaml(config.out))
     (config.out / CONFIG_FILE).write_text(config.model_dump_json(indent=2) + "\n")
+    digests = {
+        split: split_digest(config.out, split)
+        for split, count in config.counts().items()
+        if count > 0
+    }
+    (config.out / DIGESTS_FILE).write_text(json.dumps(digests, indent=2) + "\n")
+    return digests
 
 
 def _existing_config(config: DatasetConfig) -> DatasetConfig:

@@ -57,6 +57,10 @@ CONDITIONS = (
 )
 """``by_condition``'s pairs of buckets: the meta field that sorts a frame, and the
 bucket's name when it is set and when not."""
+IMPAIRMENTS = ("fog", "night", "blur", "jpeg_quality")
+UNIMPAIRED = "unimpaired"
+"""``by_condition``'s bucket of frames with none of ``IMPAIRMENTS``: clear daylight, a
+still camera and raw pixels, the nearest this data comes to a benign test set."""
 
 MISS_KINDS = ("found", "misfit", "elsewhere", "below_threshold", "no_box")
 """What became of a visible drone (``miss_kind``), each pointing at a different fix:
@@ -213,7 +217,7 @@ def evaluate(
       ``by_contrast`` (``box_contrast`` of the first true box: under 3, 3-10, 10+ sd),
       ``by_distance`` (0-10, 10-20, 20+ m) and ``by_condition`` (fog / clear,
       night / day, textured / plain ground and walls, motion-blurred / sharp, JPEG /
-      raw) and ``by_resolution`` (WxH),
+      raw, and ``unimpaired``: none of fog, night, blur, JPEG) and ``by_resolution`` (WxH),
       each with the same keys;
       ``negative_false_alarm_rate`` is the share of empty frames with any box;
     * ``misses``: the visible frames counted by ``miss_kind``, ``found`` among them
@@ -232,6 +236,7 @@ def evaluate(
     by_box_size = {name: _Tally() for name, _, _ in SIZE_BUCKETS}
     by_contrast = {name: _Tally() for name, _, _ in CONTRAST_BUCKETS}
     by_condition = {name: _Tally() for _, yes, no in CONDITIONS for name in (yes, no)}
+    by_condition[UNIMPAIRED] = _Tally()
     by_resolution: dict[str, _Tally] = {}
     hull_overall = _Tally()
     hull_by_resolution: dict[str, _Tally] = {}
@@ -259,6 +264,8 @@ def evaluate(
             by_contrast[contrast_bucket].add(truths, dets, candidates)
         for field, yes, no in CONDITIONS:
             by_condition[yes if record.get(field) else no].add(truths, dets, candidates)
+        if not any(record.get(field) for field in IMPAIRMENTS):
+            by_condition[UNIMPAIRED].add(truths, dets, candidates)
         size = f"{record['width']}x{record['height']}"
         by_resolution.setdefault(size, _Tally()).add(truths, dets, candidates)
         hull = record.get("hull_box_px")

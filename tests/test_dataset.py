@@ -14,6 +14,7 @@ from pydantic import ValidationError
 
 from detector_service.dataset import (
     CONFIG_FILE,
+    DIGESTS_FILE,
     SPLITS,
     DatasetConfig,
     DatasetConfigError,
@@ -22,6 +23,7 @@ from detector_service.dataset import (
     label_box,
     main,
     read_yolo_labels,
+    split_digest,
     swept_box,
     yolo_line,
 )
@@ -81,6 +83,33 @@ def test_layout_and_data_yaml(dataset: tuple[Path, dict[str, Any]]) -> None:
     # The config it was made with, read back whole (what the model card keeps).
     written = DatasetConfig.model_validate_json((out / CONFIG_FILE).read_text())
     assert written == small_config(out)
+    digests = json.loads((out / DIGESTS_FILE).read_text())
+    assert digests == summary["digests"]
+    assert {split: d["frames"] for split, d in digests.items()} == COUNTS
+
+
+def test_a_digest_changes_with_any_file_of_its_split(tmp_path: Path) -> None:
+    out = tmp_path / "ds"
+    generate(small_config(out).model_copy(update={"train": 3, "val": 0, "test": 0, "calib": 0}))
+    before = split_digest(out, "train")
+    assert json.loads((out / DIGESTS_FILE).read_text()) == {"train": before}
+    label = sorted((out / "labels" / "train").glob("*.txt"))[0]
+    text = label.read_text()
+    label.write_text(text + " ")
+    assert split_digest(out, "train")["records_sha256"] != before["records_sha256"]
+    label.write_text(text)
+    image = sorted((out / "images" / "train").glob("*.png"))[-1]
+    pixels = image.read_bytes()
+    image.write_bytes(pixels[:-1])
+    changed = split_digest(out, "train")
+    assert changed["images_sha256"] != before["images_sha256"]
+    assert changed["records_sha256"] == before["records_sha256"]
+    image.write_bytes(pixels)
+    renamed = image.with_name("x" + image.name)
+    image.rename(renamed)  # the same bytes under another name
+    assert split_digest(out, "train")["images_sha256"] != before["images_sha256"]
+    renamed.rename(image)
+    assert split_digest(out, "train") == before
 
 
 def test_labels_round_trip_to_oracle_boxes(dataset: tuple[Path, dict[str, Any]]) -> None:
@@ -272,9 +301,9 @@ def test_swept_blur_labels_change_only_the_blurred_frames_labels(
 def test_same_seed_same_labels_and_meta(
     dataset: tuple[Path, dict[str, Any]], tmp_path: Path
 ) -> None:
-    out, _ = dataset
+    out, summary = dataset
     again = tmp_path / "again"
-    generate(small_config(again))
+    assert generate(small_config(again))["digests"] == summary["digests"]
     for split in SPLITS:
         meta = f"meta/{split}.jsonl"
         assert (again / meta).read_bytes() == (out / meta).read_bytes()
@@ -331,7 +360,7 @@ def test_only_adds_a_split_as_a_whole_run_writes_it(
     out, _ = dataset
     later = tmp_path / "later"
     generate(small_config(later).model_copy(update={"calib": 0}))
-    kept = ("data.yaml", CONFIG_FILE, "calib.jsonl")
+    kept = ("data.yaml", CONFIG_FILE, DIGESTS_FILE, "calib.jsonl")
     others = [f for f in later.rglob("*") if f.is_file() and "calib" not in f.parts[-2]]
     others = [f for f in others if f.name not in kept]
     before = {f: (f.stat().st_mtime_ns, f.read_bytes()) for f in others}
@@ -348,6 +377,8 @@ def test_only_adds_a_split_as_a_whole_run_writes_it(
     assert {f: (f.stat().st_mtime_ns, f.read_bytes()) for f in others} == before
     written = DatasetConfig.model_validate_json((later / CONFIG_FILE).read_text())
     assert written == small_config(later)
+    whole = json.loads((out / DIGESTS_FILE).read_text())
+    assert summary["digests"] == json.loads((later / DIGESTS_FILE).read_text()) == whole
     # Written again with fewer frames, the split holds those alone.
     generate(small_config(later).model_copy(update={"calib": 2}), only=["calib"])
     assert len(list((later / "images" / "calib").glob("*.png"))) == 2
@@ -408,10 +439,13 @@ def test_the_recorded_config_says_what_is_on_disk_after_an_interruption(
     recorded = DatasetConfig.model_validate_json((out / CONFIG_FILE).read_text())
     assert (recorded.val, recorded.calib) == (4, 2)
     assert (len(records(out, "val")), len(records(out, "calib"))) == (4, 2)
+    recorded_digests = json.loads((out / DIGESTS_FILE).read_text())
+    assert {split: d["frames"] for split, d in recorded_digests.items()} == {"val": 4, "calib": 2}
     calls.clear()
     with pytest.raises(KeyboardInterrupt):
         generate(config.model_copy(update={"val": 4, "calib": 3}))
     assert not (out / CONFIG_FILE).exists()
+    assert not (out / DIGESTS_FILE).exists()
     with pytest.raises(DatasetConfigError, match="missing"):
         generate(config, only=["calib"])
 

@@ -268,7 +268,13 @@ def test_tiny_training_and_evaluation(tiny_dataset: Path, tmp_path: Path) -> Non
     assert report["detection_rate"] is not None
     assert set(report["by_distance"]) == {"0-10m", "10-20m", "20m+"}
     conditions = {"fog", "clear", "night", "day", "textured", "plain"}
-    assert set(report["by_condition"]) == conditions | {"blurred", "sharp", "jpeg", "raw"}
+    assert set(report["by_condition"]) == conditions | {
+        "blurred",
+        "sharp",
+        "jpeg",
+        "raw",
+        "unimpaired",
+    }
     meta = read_meta(tiny_dataset, "test")
     for flag, (yes, no) in {
         "textured": ("textured", "plain"),
@@ -278,6 +284,10 @@ def test_tiny_training_and_evaluation(tiny_dataset: Path, tmp_path: Path) -> Non
         count = sum(bool(r[flag]) for r in meta)
         assert report["by_condition"][yes]["frames"] == count, flag
         assert report["by_condition"][no]["frames"] == 4 - count, flag
+    unimpaired = [
+        r for r in meta if not any(r[f] for f in ("fog", "night", "blur", "jpeg_quality"))
+    ]
+    assert report["by_condition"]["unimpaired"]["frames"] == len(unimpaired)
     assert sum(v["frames"] for v in report["by_distance"].values()) == 4
     assert set(report["by_box_size"]) == {"<4px", "4-8px", "8-16px", "16px+"}
     assert sum(v["visible_frames"] for v in report["by_box_size"].values()) == 4

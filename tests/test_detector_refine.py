@@ -11,7 +11,7 @@ import torch.nn.functional as F
 
 from detector_service.card import THRESHOLDS, make_card
 from detector_service.data import YoloDataset
-from detector_service.dataset import DatasetConfig, generate
+from detector_service.dataset import DatasetConfig, generate, split_digest
 from detector_service.model import (
     CenterNet,
     Detection,
@@ -231,6 +231,7 @@ def test_second_stage_trains_only_the_edge_head(small_drones: Path, tmp_path: Pa
     card = make_card(out, small_drones, "two stages")
     assert card["init"] == stage_one  # the card tells both stages
     assert card["dataset"]["test"] == card["test"]["frames"]  # the data's own config
+    assert card["dataset_digests"]["test"] == split_digest(small_drones, "test")
     # The threshold is set on the calibration split's empty frames (val has none here).
     rule = card["threshold_rule"]
     assert {k: rule[k] for k in ("split", "empty_frames", "max_false_alarm")} == {
