@@ -172,6 +172,9 @@ def train(
         trained.parameters(), lr=config.lr, weight_decay=config.weight_decay
     )
     schedule = OneCycle(optimiser, config.lr, max(planned, 2))
+    shortest = schedule.total_steps
+    """The shortest the cycle was fitted to: the planned length unless the clock ever
+    refitted it, and only then does the run depend on the machine's speed."""
     budget_s = config.max_minutes * 60.0
     start = clock()
     steps = images = 0
@@ -196,6 +199,7 @@ def train(
             elapsed = clock() - start
             if steps % FIT_EVERY_STEPS == 0:  # a slow machine ends the cycle early
                 schedule.fit(fit_to_time(steps, elapsed, budget_s) or planned)
+                shortest = min(shortest, schedule.total_steps)
             if steps >= min(planned, schedule.total_steps) or elapsed > budget_s:
                 stopped = _stop_reason(steps, epoch_steps, planned)
                 break
@@ -219,6 +223,7 @@ def train(
         "epochs": len(epoch_losses),
         "steps": steps,
         "schedule_steps": schedule.total_steps,
+        "shortest_schedule_steps": shortest,
         "stopped_by": stopped,
         "seconds": round(seconds, 2),
         "images_per_s": round(images / seconds, 1) if seconds > 0 else None,
@@ -227,7 +232,15 @@ def train(
     }
     run = {
         k: summary[k]
-        for k in ("epochs", "steps", "schedule_steps", "stopped_by", "seconds", "images_per_s")
+        for k in (
+            "epochs",
+            "steps",
+            "schedule_steps",
+            "shortest_schedule_steps",
+            "stopped_by",
+            "seconds",
+            "images_per_s",
+        )
     }
     extra: dict[str, Any] = {"train": config.model_dump(mode="json"), "run": run}
     if config.init is not None:  # the stage before, so a two-stage card tells both

@@ -39,6 +39,7 @@ from detector_service.model import (
     fold_batchnorm,
     load_weights,
     save_weights,
+    weights_extra,
 )
 from detector_service.settings import DEFAULT_WEIGHTS
 from detector_service.train import TrainDetectorConfig, _seed_worker, train
@@ -488,6 +489,31 @@ def test_train_cli_sets_the_backbone_widths(
     assert not (tmp_path / "ft.pt").exists()
 
 
+def test_the_same_data_and_seed_train_the_same_weights(tiny_dataset: Path, tmp_path: Path) -> None:
+    """With a cycle the clock never refits, a run repeats bit for bit: crops, flips and
+    gains drawn in a loader process, the shipped recipe's losses."""
+    recipe = {"regress_area": "neighbourhood", "min_radius": 1, "iou_weight": 1.0}
+    config = TrainDetectorConfig(
+        data=tiny_dataset,
+        out=tmp_path / "a.pt",
+        epochs=3,
+        batch=4,
+        threads=1,
+        workers=1,
+        evaluate_val=False,
+        negative_weight=10.0,
+        **recipe,
+    )
+    runs = [
+        train(config.model_copy(update={"out": tmp_path / name, "seed": seed}))
+        for name, seed in (("a.pt", 0), ("b.pt", 0), ("c.pt", 1))
+    ]
+    assert all(r["shortest_schedule_steps"] == r["steps"] == 6 for r in runs)
+    a, b, c = (torch.load(tmp_path / f"{n}.pt", weights_only=True)["state_dict"] for n in "abc")
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert not all(torch.equal(a[k], c[k]) for k in a)  # the seed does draw the run
+
+
 def _planned_1000_steps(data: Path, tmp_path: Path, max_minutes: float) -> TrainDetectorConfig:
     """500 epochs of the tiny dataset's 2 steps each, under a time limit for a fake clock."""
     return TrainDetectorConfig(
@@ -516,12 +542,14 @@ def test_time_limit_shortens_the_cycle_instead_of_cutting_it(
     # At step 50 the clock reads 0.74 s, so the cycle is fitted to 50 + 31 steps, and
     # the run ends where the cycle does.
     assert summary["stopped_by"] == "max_minutes"
-    assert summary["schedule_steps"] == 81
+    assert summary["schedule_steps"] == summary["shortest_schedule_steps"] == 81
     assert summary["steps"] == 81
     assert load_weights(config.out).config == config.model
     update = {"epochs": 2, "out": tmp_path / "two.pt", "max_minutes": 30.0}
     full = train(config.model_copy(update=update))
     assert (full["stopped_by"], full["steps"], full["schedule_steps"]) == ("epochs", 4, 4)
+    assert full["shortest_schedule_steps"] == 4  # never refitted
+    assert weights_extra(full["out"])["run"]["shortest_schedule_steps"] == 4
 
 
 def test_time_limit_lengthens_the_cycle_back_when_the_machine_speeds_up(
@@ -536,8 +564,9 @@ def test_time_limit_lengthens_the_cycle_back_when_the_machine_speeds_up(
 
     config = _planned_1000_steps(tiny_dataset, tmp_path, 0.05)  # 3 s
     summary = train(config, clock=clock)
-    # At step 50 (1.5 s) the cycle is fitted to 100 steps; the steps after are ten
+    # At step 50 (1.5 s) the cycle is fitted to 101 steps; the steps after are ten
     # times faster, so it is refitted longer, and the run uses its budget.
     assert summary["stopped_by"] == "max_minutes"
     assert 150 < summary["schedule_steps"] == summary["steps"] < 1000
+    assert summary["shortest_schedule_steps"] == 101  # the record that the clock refitted it
     assert 2.7 < summary["seconds"] <= 3.0
