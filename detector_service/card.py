@@ -245,7 +245,7 @@ def _dataset_config(data: Path) -> dict[str, Any] | None:
 
 def _dataset_digests(data: Path) -> dict[str, Any] | None:
     """Each split's digests as ``data`` records them (None for data made before datasets
-    recorded them): the split that rendered the same here renders the same elsewhere."""
+    recorded them), so whoever renders the data again can tell it is the same."""
     path = data / DIGESTS_FILE
     digests: dict[str, Any] | None = json.loads(path.read_text()) if path.is_file() else None
     return digests

@@ -241,15 +241,15 @@ def evaluate(
     hull_overall = _Tally()
     hull_by_resolution: dict[str, _Tally] = {}
     negatives = false_alarms = 0
-    t = detector.config.threshold if threshold is None else threshold
+    cutoff = detector.config.threshold if threshold is None else threshold
     start = time.perf_counter()
     for i, record in enumerate(data.records):
         truths = data.boxes(i)
         image = data.image(i)
-        # Every decoded peak once; those reaching the threshold are what detect(image, t)
+        # Every decoded peak once; those reaching the cutoff are what detect(image, cutoff)
         # returns (the same comparison, the same order).
         candidates = detector.detect(image, 0.0)
-        dets = [d for d in candidates if d.confidence >= t]
+        dets = [d for d in candidates if d.confidence >= cutoff]
         overall.add(truths, dets, candidates)
         bucket = _bucket(record.get("distance_m"), DISTANCE_BUCKETS) if truths else None
         if bucket is not None:
@@ -278,7 +278,7 @@ def evaluate(
     seconds = time.perf_counter() - start
     return {
         "split": split,
-        "threshold": t,
+        "threshold": cutoff,
         **overall.result(),
         "negative_frames": negatives,
         "negative_false_alarm_rate": _ratio(false_alarms, negatives),
