@@ -172,9 +172,9 @@ def train(
         trained.parameters(), lr=config.lr, weight_decay=config.weight_decay
     )
     schedule = OneCycle(optimiser, config.lr, max(planned, 2))
+    # The shortest the cycle was fitted to: the planned length unless the clock ever
+    # refitted it, and only then does the run depend on the machine's speed.
     shortest = schedule.total_steps
-    """The shortest the cycle was fitted to: the planned length unless the clock ever
-    refitted it, and only then does the run depend on the machine's speed."""
     budget_s = config.max_minutes * 60.0
     start = clock()
     steps = images = 0
