@@ -10,7 +10,13 @@ its model card records it (model, losses, 160x120 crops, batch 32) over the firs
 * ``cache_threads_2``: frames decoded once and kept in memory, two torch threads.
   Its figure includes the first epoch, which still decodes every frame: with the
   defaults (320 frames, 200 steps: 20 epochs) that is a twentieth of the run, as over
-  the shipped 30 epochs it is a thirtieth.
+  the shipped 30 epochs it is a thirtieth;
+* ``cache_threads_2_bf16``: the same with the forward pass under bfloat16 autocast
+  (``--precision bf16``).
+
+Every variant trains in the channels-last layout, as ``train`` does by default;
+``*_contiguous`` are the two loaders of the shipped weights in the layout they were
+trained in (``channels_last=False``), which is what the ratios are taken against.
 
 Usage: ``python bench/detector_training.py [--data data/detector] [--frames 320]
 [--steps 200]``. Without ``--data`` it first generates ``--frames`` frames the way
@@ -34,11 +40,24 @@ from detector_service.dataset import DatasetConfig, generate
 from detector_service.train import TrainDetectorConfig, train
 
 VARIANTS: dict[str, dict[str, Any]] = {
+    "workers_1_threads_1_contiguous": {"workers": 1, "threads": 1, "channels_last": False},
+    "cache_threads_2_contiguous": {
+        "workers": 0,
+        "threads": 2,
+        "cache_frames": True,
+        "channels_last": False,
+    },
     "workers_0_threads_2": {"workers": 0, "threads": 2},
     "workers_1_threads_1": {"workers": 1, "threads": 1},
     "cache_threads_2": {"workers": 0, "threads": 2, "cache_frames": True},
+    "cache_threads_2_bf16": {
+        "workers": 0,
+        "threads": 2,
+        "cache_frames": True,
+        "precision": "bf16",
+    },
 }
-BASELINE = "workers_1_threads_1"
+BASELINE = "workers_1_threads_1_contiguous"
 
 
 def first_frames(data: Path, frames: int, into: Path) -> Path:

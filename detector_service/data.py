@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -110,13 +111,32 @@ class YoloDataset(Dataset[dict[str, torch.Tensor]]):
     def image(self, index: int) -> np.ndarray:
         """The frame as RGB; with the cache, the kept array (read-only: copy to write)."""
         if self.frames is None:
-            return read_rgb(self.root / self.records[index]["image"])
+            return self._read_record(index)
         frame = self.frames.get(index)
         if frame is None:
-            frame = read_rgb(self.root / self.records[index]["image"])
+            frame = self._read_record(index)
             frame.flags.writeable = False
             self.frames[index] = frame
         return frame
+
+    def preload(self, threads: int = 1) -> None:
+        """Decode every frame into the cache now, ``threads`` at a time.
+
+        Why before training: a training clock that saw the first epoch decode at a
+        quarter of the later epochs' speed would fit the learning-rate cycle to the
+        slow epoch (see ``schedule``), and the run would then depend on the machine.
+        OpenCV's decoder releases the GIL, so threads overlap.
+        """
+        if self.frames is None:
+            raise DatasetError(f"{self.root} ({self.split}): preload needs cache=True")
+        missing = [i for i in range(len(self)) if i not in self.frames]
+        with ThreadPoolExecutor(max_workers=threads) as pool:
+            for i, frame in zip(missing, pool.map(self._read_record, missing), strict=True):
+                frame.flags.writeable = False
+                self.frames[i] = frame
+
+    def _read_record(self, index: int) -> np.ndarray:
+        return read_rgb(self.root / self.records[index]["image"])
 
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
         img, boxes = self.image(index), self.boxes(index)

@@ -15,7 +15,7 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -59,9 +59,20 @@ class TrainDetectorConfig(BaseModel):
     )
     cache_frames: bool = Field(
         False,
-        description="keep every train frame in memory once decoded (3 bytes a pixel: "
-        "9 GB for the shipped 15 000-frame split, in each loader process), so reading "
-        "one after the first epoch is a copy, not a PNG decode",
+        description="decode every train frame into memory before the clock starts "
+        "(3 bytes a pixel: 9 GB for the shipped 15 000-frame split, which loader "
+        "processes share from the fork), so reading one is a crop, not a PNG decode",
+    )
+    precision: Literal["fp32", "bf16"] = Field(
+        "fp32",
+        description="arithmetic of the forward pass: bf16 runs it under torch's CPU "
+        "autocast (convolutions in bfloat16, the weights, BatchNorm statistics and losses "
+        "in float32), about 1.5x faster a step where the CPU has AVX-512 BF16",
+    )
+    channels_last: bool = Field(
+        True,
+        description="train in the channels-last memory layout (the one the served "
+        "model runs in): the same arithmetic, about 1.3-1.5x faster a step on this CPU",
     )
     max_minutes: float = Field(
         50.0,
@@ -134,6 +145,8 @@ def train(
     model = CenterNet(config.model)
     if config.init is not None:
         _load_init(model, config.init)
+    if config.channels_last:
+        model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
     refine = (
         WindowSampler(
             config.model.refine_window, config.model.refine_max_size, config.refine_jitter
@@ -157,6 +170,10 @@ def train(
     )
     if len(dataset) == 0:
         raise DatasetError(f"{config.data}: the train split is empty")
+    decode_start = clock()
+    if config.cache_frames:  # before the clock starts: it times training, not decoding
+        dataset.preload(threads=config.threads)
+    decode_seconds = clock() - decode_start
     sampler = ResolutionBatchSampler(dataset, config.batch, seed=config.seed)
     loader = DataLoader(
         dataset,
@@ -186,7 +203,10 @@ def train(
     for _ in range(config.epochs):
         running, batches = 0.0, 0
         for batch in loader:
-            losses = _losses(model, batch, config)
+            if config.channels_last:
+                batch["image"] = batch["image"].contiguous(memory_format=torch.channels_last)
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=config.precision == "bf16"):
+                losses = _losses(model, batch, config)
             optimiser.zero_grad(set_to_none=True)
             losses["loss"].backward()
             optimiser.step()
@@ -216,6 +236,7 @@ def train(
             break
     seconds = clock() - start
     model.eval()
+    model.to(memory_format=torch.contiguous_format)  # type: ignore[call-overload]  # as saved before
     summary: dict[str, Any] = {
         "out": str(config.out),
         "seed": config.seed,
@@ -226,6 +247,7 @@ def train(
         "shortest_schedule_steps": shortest,
         "stopped_by": stopped,
         "seconds": round(seconds, 2),
+        "decode_seconds": round(decode_seconds, 2),
         "images_per_s": round(images / seconds, 1) if seconds > 0 else None,
         "epoch_losses": [round(v, 5) for v in epoch_losses],
         "step_losses": [round(v, 5) for v in step_losses],
@@ -239,6 +261,7 @@ def train(
             "shortest_schedule_steps",
             "stopped_by",
             "seconds",
+            "decode_seconds",
             "images_per_s",
         )
     }
@@ -291,7 +314,7 @@ def _detection_terms(
     outputs: torch.Tensor, batch: dict[str, torch.Tensor], config: TrainDetectorConfig
 ) -> dict[str, torch.Tensor]:
     return detection_loss(
-        outputs,
+        outputs.float(),  # the losses in float32 under bf16 autocast
         batch,
         config.size_weight,
         config.offset_weight,
@@ -321,7 +344,7 @@ def _losses(
         windows = [(n, int(origins[n][0]), int(origins[n][1])) for n in keep]
         logits = model.refine_logits(features, windows)
         edge = projection_loss(
-            logits, batch["refine_cols"][keep], batch["refine_rows"][keep], valid[keep]
+            logits.float(), batch["refine_cols"][keep], batch["refine_rows"][keep], valid[keep]
         )
     else:
         edge = losses["loss"].new_zeros(())
@@ -349,7 +372,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--cache-frames",
         action="store_true",
-        help="keep decoded train frames in memory (9 GB for the shipped data)",
+        help="decode the train frames into memory before training (9 GB for the shipped data)",
+    )
+    parser.add_argument(
+        "--precision",
+        choices=["fp32", "bf16"],
+        default=d.precision,
+        help="forward pass in float32 or under bfloat16 autocast",
     )
     parser.add_argument(
         "--max-minutes",
@@ -431,6 +460,7 @@ def _config_of(args: argparse.Namespace) -> TrainDetectorConfig:
         threads=args.threads,
         workers=args.workers,
         cache_frames=args.cache_frames,
+        precision=args.precision,
         max_minutes=args.max_minutes,
         max_steps=args.max_steps,
         iou_weight=args.iou_weight,

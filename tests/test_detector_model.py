@@ -6,6 +6,7 @@ import json
 import math
 import shutil
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -21,7 +22,7 @@ from detector_service.card import (
     threshold_split,
     threshold_sweep,
 )
-from detector_service.data import YoloDataset, read_meta
+from detector_service.data import DatasetError, YoloDataset, read_meta
 from detector_service.dataset import DatasetConfig, generate
 from detector_service.evaluation import MISS_KINDS, box_contrast, evaluate, miss_kind
 from detector_service.evaluation import main as evaluate_main
@@ -219,6 +220,16 @@ def test_kept_frames_repeat_the_reads_without_the_files(tiny_dataset: Path, tmp_
         shutil.rmtree(copy / "images", ignore_errors=True)  # now only kept frames serve
     for i in range(len(kept)):  # augmenting never wrote into a kept frame
         assert np.array_equal(kept.image(i), read.image(i))
+    preloaded = YoloDataset(
+        tiny_dataset, "train", augment=True, crop=(160, 120), seed=5, cache=True
+    )
+    preloaded.preload(threads=2)
+    assert preloaded.frames is not None and len(preloaded.frames) == len(preloaded)
+    again = YoloDataset(tiny_dataset, "train", augment=True, crop=(160, 120), seed=5)
+    for i in range(len(again)):  # decoding up front draws nothing
+        assert torch.equal(preloaded[i]["image"], again[i]["image"]), i
+    with pytest.raises(DatasetError, match="preload needs cache=True"):
+        again.preload()
     whole = YoloDataset(tiny_dataset, "train", cache=True)
     whole[0]["image"].zero_()  # a caller may write into its tensor, not into the cache
     assert torch.equal(whole[0]["image"], YoloDataset(tiny_dataset, "train")[0]["image"])
@@ -512,6 +523,46 @@ def test_the_same_data_and_seed_train_the_same_weights(tiny_dataset: Path, tmp_p
     a, b, c = (torch.load(tmp_path / f"{n}.pt", weights_only=True)["state_dict"] for n in "abc")
     assert all(torch.equal(a[k], b[k]) for k in a)
     assert not all(torch.equal(a[k], c[k]) for k in a)  # the seed does draw the run
+
+
+def test_bf16_autocast_trains_repeatably_and_saves_float32(
+    tiny_dataset: Path, tmp_path: Path
+) -> None:
+    """``precision="bf16"`` changes the arithmetic (the weights differ from float32's),
+    repeats bit for bit (again with the frames decoded up front: the cache draws
+    nothing), and saves the usual file: float32 tensors in the contiguous layout,
+    though they trained channels-last."""
+    config = TrainDetectorConfig(
+        data=tiny_dataset,
+        out=tmp_path / "fp32.pt",
+        epochs=3,
+        batch=4,
+        threads=1,
+        evaluate_val=False,
+        iou_weight=1.0,
+    )
+    assert config.channels_last
+    names = ("fp32.pt", "bf16.pt", "bf16_again.pt")
+    updates: list[dict[str, Any]] = [
+        {"precision": "fp32"},
+        {"precision": "bf16"},
+        {"precision": "bf16", "cache_frames": True},
+    ]
+    runs = [
+        train(config.model_copy(update={"out": tmp_path / name, **update}))
+        for name, update in zip(names, updates, strict=True)
+    ]
+    assert runs[2]["decode_seconds"] > 0.0 == runs[1]["decode_seconds"]
+    assert all(math.isfinite(loss) for r in runs for loss in r["step_losses"])
+    fp32, bf16, again = (
+        torch.load(tmp_path / name, weights_only=True)["state_dict"] for name in names
+    )
+    assert all(torch.equal(bf16[k], again[k]) for k in bf16)
+    assert not all(torch.equal(bf16[k], fp32[k]) for k in bf16)
+    for state in (fp32, bf16):
+        assert all(t.is_contiguous() for t in state.values())
+        assert {t.dtype for t in state.values()} <= {torch.float32, torch.int64}
+    assert weights_extra(tmp_path / "bf16.pt")["train"]["precision"] == "bf16"
 
 
 def _planned_1000_steps(data: Path, tmp_path: Path, max_minutes: float) -> TrainDetectorConfig:
