@@ -72,7 +72,8 @@ class TrainDetectorConfig(BaseModel):
     channels_last: bool = Field(
         True,
         description="train in the channels-last memory layout (the one the served "
-        "model runs in): the same arithmetic, about 1.3-1.5x faster a step on this CPU",
+        "model runs in): the same sums in another order, so other floats, not better "
+        "or worse ones; about 1.3-1.5x faster a step on this CPU",
     )
     max_minutes: float = Field(
         50.0,

@@ -36,14 +36,14 @@ CARD_MARGIN = 0.08
 rate's standard error is about 2.5 points)."""
 DETECTION_RATE_FLOOR = 0.7
 """Of the held-out frames (3-30 m, boxes 2-10 px tall, labelled with the drone's own
-pixels, textured ground in half of them): the card says 80.0 % and these frames 73.4 %,
+pixels, textured ground in half of them): the card says 82.2 % and these frames 75.0 %,
 below the issue's 99.5 % target, which these weights miss; the README says why."""
 CHASE_FLOORS = {"plain": (140, 0.7), "textured": (120, 0.65)}
 """Frames of a real 150-step chase at 320x240 that the PID, steered by the detector,
 keeps in view, and the share of them the detector's box matches, against the oracle's
-hull boxes (boxes ~5 px tall). Measured on seed 11: 144 and 76 % over plain scenery
-(76-91 % on seeds 11-13), 145 and 78 % over textured scenery (at seed 12 the PID keeps
-the drone in view in 95 of 150 frames there; at 640x480 in 147)."""
+hull boxes (boxes ~5 px tall). Measured on seed 11: 146 and 75 % over plain scenery
+(75-86 % on seeds 11-13), 143 and 82 % over textured scenery (64-85 % on seeds 11-13;
+with the weights before, at seed 12, the PID kept the drone in view in 95 frames)."""
 
 
 @pytest.fixture(scope="module")
@@ -70,6 +70,13 @@ def test_shipped_weights_are_small_and_match_their_card(card: dict) -> None:
     assert f"--out detector_service/weights/{DEFAULT_WEIGHTS.name}" in card["command"]
     assert card["test"]["visible_frames"] >= 1000
     assert card["dataset"]["test"] == card["test"]["frames"]  # the data it was scored on
+    # The digests of every split it was trained, calibrated and scored on, so data
+    # rendered again can be checked against them.
+    digests = card["dataset_digests"]
+    assert set(digests) == {"train", "val", "test", "calib"}
+    for split, digest in digests.items():
+        assert digest["frames"] == card["dataset"][split], split
+        assert all(len(digest[k]) == 64 for k in ("records_sha256", "images_sha256")), split
 
 
 def test_shipped_threshold_is_set_on_the_calibration_split(card: dict) -> None:
@@ -90,7 +97,8 @@ def test_shipped_weights_are_trained_from_scratch_with_textures_under_an_hour(ca
     assert "--init" not in card["command"] and card["init"] is None
     assert card["train"]["init"] is None
     assert card["run"]["stopped_by"] == "epochs"  # the whole cycle, not cut by the clock
-    assert card["run"]["seconds"] < 3600
+    # The frames' decoding (--cache-frames) is outside the training clock, not the hour.
+    assert card["run"]["seconds"] + card["run"]["decode_seconds"] < 3600
 
 
 def test_card_command_repeats_the_recorded_training(card: dict) -> None:
@@ -103,6 +111,7 @@ def test_card_command_repeats_the_recorded_training(card: dict) -> None:
     args = vars(parser.parse_args(shlex.split(command.removeprefix(prefix))))
     recorded = card["train"]
     options = ("epochs", "batch", "lr", "seed", "threads", "workers", "max_minutes")
+    options += ("cache_frames", "precision")
     losses = ("iou_weight", "regress_area", "min_radius", "negative_weight")
     for option in options + losses:
         assert args[option] == recorded[option], option
