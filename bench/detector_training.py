@@ -1,22 +1,24 @@
 """Detector training speed, side by side in one run; prints one JSON object.
 
 Each variant is a real ``detector_service.train.train`` run of the shipped recipe as
-its model card records it (model, losses, 160x120 crops, batch 32) over the first
+its model card records it (model, losses, 160x120 crops, batch 32), with the loader,
+threads, layout and precision of the variant, over the first
 ``--frames`` frames of a dataset's train split, for ``--steps`` steps:
 
 * ``workers_0_threads_2``: frames read in the training loop, two torch threads;
 * ``workers_1_threads_1``: one loader process reads ahead, one torch thread (what
   ``make detector`` ran before ``--cache-frames``);
-* ``cache_threads_2``: frames decoded once and kept in memory, two torch threads.
-  Its figure includes the first epoch, which still decodes every frame: with the
-  defaults (320 frames, 200 steps: 20 epochs) that is a twentieth of the run, as over
-  the shipped 30 epochs it is a thirtieth;
+* ``cache_threads_2``: frames decoded into memory before training, two torch
+  threads. Its figure counts the decoding: with the defaults (320 frames, 200 steps:
+  20 epochs) it is a twentieth of the run's frames, as over 30 epochs it is a
+  thirtieth (60 for the shipped recipe);
 * ``cache_threads_2_bf16``: the same with the forward pass under bfloat16 autocast
   (``--precision bf16``).
 
 Every variant trains in the channels-last layout, as ``train`` does by default;
-``*_contiguous`` are the two loaders of the shipped weights in the layout they were
-trained in (``channels_last=False``), which is what the ratios are taken against.
+``*_contiguous`` are the two loaders of the 30-epoch weights shipped until
+2026-12-20, in the layout they were trained in (``channels_last=False``); the first,
+their training run's, is what the ratios are taken against.
 
 Usage: ``python bench/detector_training.py [--data data/detector] [--frames 320]
 [--steps 200]``. Without ``--data`` it first generates ``--frames`` frames the way
@@ -39,24 +41,23 @@ from detector_service.data import read_meta
 from detector_service.dataset import DatasetConfig, generate
 from detector_service.train import TrainDetectorConfig, train
 
+LOADER = {"workers": 1, "threads": 1, "cache_frames": False}
+CACHE = {"workers": 0, "threads": 2, "cache_frames": True}
 VARIANTS: dict[str, dict[str, Any]] = {
-    "workers_1_threads_1_contiguous": {"workers": 1, "threads": 1, "channels_last": False},
-    "cache_threads_2_contiguous": {
+    "workers_1_threads_1_contiguous": {**LOADER, "channels_last": False, "precision": "fp32"},
+    "cache_threads_2_contiguous": {**CACHE, "channels_last": False, "precision": "fp32"},
+    "workers_0_threads_2": {
         "workers": 0,
         "threads": 2,
-        "cache_frames": True,
-        "channels_last": False,
+        "cache_frames": False,
+        "channels_last": True,
+        "precision": "fp32",
     },
-    "workers_0_threads_2": {"workers": 0, "threads": 2},
-    "workers_1_threads_1": {"workers": 1, "threads": 1},
-    "cache_threads_2": {"workers": 0, "threads": 2, "cache_frames": True},
-    "cache_threads_2_bf16": {
-        "workers": 0,
-        "threads": 2,
-        "cache_frames": True,
-        "precision": "bf16",
-    },
+    "workers_1_threads_1": {**LOADER, "channels_last": True, "precision": "fp32"},
+    "cache_threads_2": {**CACHE, "channels_last": True, "precision": "fp32"},
+    "cache_threads_2_bf16": {**CACHE, "channels_last": True, "precision": "bf16"},
 }
+"""Each variant sets every option that decides the speed, whatever the card's recipe says."""
 BASELINE = "workers_1_threads_1_contiguous"
 
 
@@ -79,8 +80,9 @@ def images_per_s(
         {**recipe, **run, "evaluate_val": False, "init": None, **variant}
     )
     summary = train(config)
-    rate: float = summary["images_per_s"]
-    return rate
+    # The decoding ahead of the clock (--cache-frames) is part of what the run costs.
+    rate: float = summary["steps"] * config.batch / (summary["seconds"] + summary["decode_seconds"])
+    return round(rate, 1)
 
 
 def main() -> None:

@@ -97,7 +97,7 @@ def test_shipped_weights_are_trained_from_scratch_with_textures_under_an_hour(ca
     assert "--init" not in card["command"] and card["init"] is None
     assert card["train"]["init"] is None
     assert card["run"]["stopped_by"] == "epochs"  # the whole cycle, not cut by the clock
-    # The frames' decoding (--cache-frames) is outside the training clock, not the hour.
+    # The decoding of --cache-frames runs before the training clock; the hour counts it.
     assert card["run"]["seconds"] + card["run"]["decode_seconds"] < 3600
 
 
