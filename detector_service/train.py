@@ -73,7 +73,7 @@ class TrainDetectorConfig(BaseModel):
         True,
         description="train in the channels-last memory layout (the one the served "
         "model runs in): the same sums in another order, so other floats, not better "
-        "or worse ones; about 1.3-1.5x faster a step on this CPU",
+        "or worse ones; about 1.2-1.3x faster a step here, and what bf16 needs to pay",
     )
     max_minutes: float = Field(
         50.0,
