@@ -42,19 +42,16 @@ from detector_service.dataset import DatasetConfig, generate
 from detector_service.train import TrainDetectorConfig, train
 
 LOADER = {"workers": 1, "threads": 1, "cache_frames": False}
+IN_LOOP = {"workers": 0, "threads": 2, "cache_frames": False}
 CACHE = {"workers": 0, "threads": 2, "cache_frames": True}
+CONTIGUOUS_FP32 = {"channels_last": False, "precision": "fp32"}
+CHANNELS_LAST_FP32 = {"channels_last": True, "precision": "fp32"}
 VARIANTS: dict[str, dict[str, Any]] = {
-    "workers_1_threads_1_contiguous": {**LOADER, "channels_last": False, "precision": "fp32"},
-    "cache_threads_2_contiguous": {**CACHE, "channels_last": False, "precision": "fp32"},
-    "workers_0_threads_2": {
-        "workers": 0,
-        "threads": 2,
-        "cache_frames": False,
-        "channels_last": True,
-        "precision": "fp32",
-    },
-    "workers_1_threads_1": {**LOADER, "channels_last": True, "precision": "fp32"},
-    "cache_threads_2": {**CACHE, "channels_last": True, "precision": "fp32"},
+    "workers_1_threads_1_contiguous": {**LOADER, **CONTIGUOUS_FP32},
+    "cache_threads_2_contiguous": {**CACHE, **CONTIGUOUS_FP32},
+    "workers_0_threads_2": {**IN_LOOP, **CHANNELS_LAST_FP32},
+    "workers_1_threads_1": {**LOADER, **CHANNELS_LAST_FP32},
+    "cache_threads_2": {**CACHE, **CHANNELS_LAST_FP32},
     "cache_threads_2_bf16": {**CACHE, "channels_last": True, "precision": "bf16"},
 }
 """Each variant sets every option that decides the speed, whatever the card's recipe says."""
@@ -80,8 +77,10 @@ def images_per_s(
         {**recipe, **run, "evaluate_val": False, "init": None, **variant}
     )
     summary = train(config)
-    # The decoding ahead of the clock (--cache-frames) is part of what the run costs.
-    rate: float = summary["steps"] * config.batch / (summary["seconds"] + summary["decode_seconds"])
+    # The decoding ahead of the clock (--cache-frames) is part of what the run costs;
+    # the run's own rate is over its training clock only.
+    images = summary["images_per_s"] * summary["seconds"]
+    rate: float = images / (summary["seconds"] + summary["decode_seconds"])
     return round(rate, 1)
 
 
