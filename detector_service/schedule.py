@@ -13,6 +13,14 @@ The refit goes both ways, up to the planned length. When it could only shorten, 
 slow spell decided the whole run: the same recipe, slowed to 40 images/s for its
 second epoch by other work on the machine and at 53-54 afterwards, had its cycle fixed
 at 6 718 steps then and ended at 68 of its 90 minutes.
+
+Nor is the cycle fitted in a run's first tenth of its time limit. A run's first minutes
+are not its speed, and a cycle fitted then to a slow start makes the run depend on the
+machine: ``make detector``'s 60-epoch run, on the 2-core machine, went at 289 images/s
+in its first epoch and 379 over the whole run, against the 273 its 28 140 steps needed;
+fitted from its first 50 steps on, its cycle was shortened to 26 269 steps early in the
+first epoch and lengthened back later, so it followed a curve no other run repeats.
+From a tenth of the limit on, a cycle that still cannot end in time is fitted as before.
 """
 
 from __future__ import annotations
@@ -31,6 +39,8 @@ BETA1_RANGE = (0.85, 0.95)
 """Adam's β1 falls to the low value as the rate rises, and climbs back as it anneals."""
 FIT_EVERY_STEPS = 50
 """How often ``fit_to_time`` is asked, by the training loop."""
+FIT_AFTER_FRACTION = 0.1
+"""Share of the time limit that passes before ``fit_to_time`` refits the cycle."""
 
 
 class OneCycle:
@@ -80,8 +90,12 @@ def one_cycle_at(step: int, total_steps: int, peak_lr: float) -> tuple[float, fl
 
 
 def fit_to_time(steps_done: int, elapsed_s: float, budget_s: float) -> int | None:
-    """The total steps that end by ``budget_s`` at the speed so far (None before any)."""
-    if steps_done < 1 or elapsed_s <= 0.0:
+    """The total steps that end by ``budget_s`` at the speed so far.
+
+    None (keep the cycle) before any step, and before ``FIT_AFTER_FRACTION`` of the
+    budget has passed.
+    """
+    if steps_done < 1 or elapsed_s <= 0.0 or elapsed_s < FIT_AFTER_FRACTION * budget_s:
         return None
     return steps_done + max(1, int((budget_s - elapsed_s) * steps_done / elapsed_s))
 

@@ -603,6 +603,30 @@ def test_time_limit_shortens_the_cycle_instead_of_cutting_it(
     assert weights_extra(full["out"])["run"]["shortest_schedule_steps"] == 4
 
 
+def test_a_slow_start_within_the_first_tenth_of_the_limit_is_not_fitted_to(
+    tiny_dataset: Path, tmp_path: Path
+) -> None:
+    """A fake clock at 2.6 ms a reading for the first 50 steps (76 readings), then 1 ms.
+
+    At step 50 the clock reads 0.2 s of a 3 s limit: the speed so far would end the
+    cycle near 780 steps, but a tenth of the limit has not passed. From 0.3 s on the speed
+    so far ends the planned 1 000 steps in time, so the cycle is never refitted and the
+    run repeats whatever the machine's first steps cost.
+    """
+    readings = iter(range(1_000_000))
+
+    def clock() -> float:
+        k = next(readings)
+        return 0.0026 * min(k, 76) + 0.001 * max(0, k - 76)
+
+    config = _planned_1000_steps(tiny_dataset, tmp_path, 0.05)  # 3 s
+    summary = train(config, clock=clock)
+    assert summary["stopped_by"] == "epochs"
+    assert summary["steps"] == summary["schedule_steps"] == 1000
+    assert summary["shortest_schedule_steps"] == 1000  # never refitted
+    assert summary["seconds"] < 3.0
+
+
 def test_time_limit_lengthens_the_cycle_back_when_the_machine_speeds_up(
     tiny_dataset: Path, tmp_path: Path
 ) -> None:

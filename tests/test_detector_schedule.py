@@ -8,6 +8,7 @@ import torch
 from detector_service.schedule import (
     BETA1_RANGE,
     END_DIVISOR,
+    FIT_AFTER_FRACTION,
     START_DIVISOR,
     WARMUP_FRACTION,
     OneCycle,
@@ -64,5 +65,9 @@ def test_fit_to_time_ends_the_cycle_by_the_budget() -> None:
     assert fit_to_time(100, 10.0, 60.0) == 600  # 10 steps/s for 50 s more
     assert fit_to_time(100, 61.0, 60.0) == 101  # over the budget: one more step
     assert fit_to_time(0, 0.0, 60.0) is None
+    # In the first tenth of the budget the speed so far says too little to refit on.
+    assert FIT_AFTER_FRACTION == 0.1
+    assert fit_to_time(10, 5.9, 60.0) is None
+    assert fit_to_time(10, 6.0, 60.0) == 100
     with pytest.raises(ValueError, match="total_steps"):
         OneCycle(_adamw(), 1e-3, 0)
