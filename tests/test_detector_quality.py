@@ -31,19 +31,22 @@ from trainer_client.pid import PIDController
 FRESH_SEED = 90_210
 """Never used by ``make detector`` (seed 0) or any other test."""
 FRESH_FRAMES = 400
-CARD_MARGIN = 0.08
-"""How far below the card's test-split figure fresh frames may fall (400 frames: the
-rate's standard error is about 2.5 points)."""
+CARD_MARGIN = 0.10
+"""How far below the card's test-split figure fresh frames may fall. The 400 frames
+come from 116 episodes, three or four frames each, and frames of one episode are
+alike, so their rate's standard error is nearer 3 points than the 2 of independent
+frames. This draw is a hard one (53 % textured frames against the split's 48 %): it
+reads 6.6, 7.2 and 7.8 points under the card for the last three weights shipped."""
 DETECTION_RATE_FLOOR = 0.7
 """Of the held-out frames (3-30 m, boxes 2-10 px tall, labelled with the drone's own
-pixels, textured ground in half of them): the card says 82.2 % and these frames 75.0 %,
+pixels, textured ground in half of them): the card says 81.4 % and these frames 73.6 %,
 below the issue's 99.5 % target, which these weights miss; the README says why."""
 CHASE_FLOORS = {"plain": (140, 0.7), "textured": (120, 0.65)}
 """Frames of a real 150-step chase at 320x240 that the PID, steered by the detector,
 keeps in view, and the share of them the detector's box matches, against the oracle's
-hull boxes (boxes ~5 px tall). Measured on seed 11: 146 and 75 % over plain scenery
-(75-86 % on seeds 11-13), 143 and 82 % over textured scenery (64-85 % on seeds 11-13;
-with the weights before, at seed 12, the PID kept the drone in view in 95 frames)."""
+hull boxes (boxes ~5 px tall). Measured on seed 11: 148 and 77 % over plain scenery
+(77-87 % on seeds 11-13), 149 and 83 % over textured scenery (75-83 % on seeds 11-13;
+with the 30-epoch weights, at seed 12, the PID kept the drone in view in 95 frames)."""
 
 
 @pytest.fixture(scope="module")
@@ -97,6 +100,9 @@ def test_shipped_weights_are_trained_from_scratch_with_textures_under_an_hour(ca
     assert "--init" not in card["command"] and card["init"] is None
     assert card["train"]["init"] is None
     assert card["run"]["stopped_by"] == "epochs"  # the whole cycle, not cut by the clock
+    # ... nor ever refitted by it, so the run is the one its command repeats bit for bit
+    run = card["run"]
+    assert run["shortest_schedule_steps"] == run["schedule_steps"] == run["steps"]
     # The decoding of --cache-frames runs before the training clock; the hour counts it.
     assert card["run"]["seconds"] + card["run"]["decode_seconds"] < 3600
 
