@@ -16,10 +16,11 @@ at 6 718 steps then and ended at 68 of its 90 minutes.
 
 Nor is the cycle fitted in a run's first tenth of its time limit. A run's first minutes
 are not its speed, and a cycle fitted then to a slow start makes the run depend on the
-machine: ``make detector``'s 60-epoch run, on the 2-core machine, went at 289 images/s
-in its first epoch and 379 over the whole run, against the 273 its 28 140 steps needed;
-fitted from its first 50 steps on, its cycle was shortened to 26 269 steps early in the
-first epoch and lengthened back later, so it followed a curve no other run repeats.
+machine: ``make detector``'s 60-epoch run, on the 2-core machine, needed 273 images/s
+for its 28 140 steps and went at 379 over the whole run (289 in its first epoch), but
+its first steps went slower; fitted from its 50th step on, its cycle was shortened to
+26 269 steps early in the first epoch and lengthened back later, so it followed a
+curve no other run repeats.
 From a tenth of the limit on, a cycle that still cannot end in time is fitted as before.
 """
 

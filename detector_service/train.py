@@ -218,8 +218,10 @@ def train(
             steps += 1
             images += int(batch["image"].shape[0])
             elapsed = clock() - start
-            fitted = fit_to_time(steps, elapsed, budget_s)
-            if steps % FIT_EVERY_STEPS == 0 and fitted is not None:
+            if (
+                steps % FIT_EVERY_STEPS == 0
+                and (fitted := fit_to_time(steps, elapsed, budget_s)) is not None
+            ):
                 schedule.fit(fitted)  # a slow machine ends the cycle early
                 shortest = min(shortest, schedule.total_steps)
             if steps >= min(planned, schedule.total_steps) or elapsed > budget_s:
