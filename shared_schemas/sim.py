@@ -106,6 +106,12 @@ class StepInfo(WireModel):
     time_s: float = Field(description="simulated time in this episode")
     scenario: ScenarioName = Field(description="intruder behaviour of this episode")
     true_box: Box | None = Field(description="oracle box; null when not visible")
+    drone_box: Box | None = Field(
+        None,
+        description="the box of the intruder's own pixels in the rendered frame, as the "
+        "detector's labels are (true_box, the hull's, is up to a pixel wider); detector "
+        "mode only, null when not visible",
+    )
     observed_box: Box | None = Field(
         None,
         description="the box in the observation: the oracle's (maybe with noise) or the "

@@ -44,7 +44,7 @@ from shared_schemas.sim import (
     StepResult,
 )
 from sim_server.airframe import load_airframe
-from sim_server.camera import PinholeCamera, PixelBox
+from sim_server.camera import PinholeCamera, PixelBox, pixel_box
 from sim_server.errors import DetectorUnavailable, EpisodeOver, InvalidConfig
 from sim_server.flight_controller import GuidedController, wrap_angle
 from sim_server.intruder import IntruderPath, MixedPath, Reference, build_path
@@ -81,6 +81,10 @@ class StepOutcome:
     visible: bool
     occluded: bool
     box_px: PixelBox | None
+    drone_box_px: PixelBox | None
+    """The box of the intruder's own pixels in the rendered frame (what the detector is
+    trained to box; the hull's ``box_px`` is up to a pixel wider): detector mode only,
+    None when no frame was rendered or the intruder is not visible."""
     observed: Observed
     terms: RewardTerms
     terminated: bool
@@ -383,9 +387,12 @@ class ChaseEnv(gym.Env[np.ndarray, np.ndarray]):
         visible = box is not None
         self._steps_lost = 0 if visible else self._steps_lost + 1
         distance = math.dist(chaser.position, intruder.position)
-        frame = None
+        frame, drone_box = None, None
         if self.observer.needs_frame:
-            frame = self.camera.render(self.world.client, pose, segmentation=False)[0]
+            # The mask costs ~4 % of the render; it scores the detector on its own labels.
+            frame, mask = self.camera.render(self.world.client, pose, segmentation=True)
+            if visible and mask is not None:
+                drone_box = pixel_box(mask, self.intruder.body)
         try:
             observed = self.observer.observe(box, distance, frame, self._noise_rng)
         except DetectorUnavailable:
@@ -414,6 +421,7 @@ class ChaseEnv(gym.Env[np.ndarray, np.ndarray]):
             visible=visible,
             occluded=occluded,
             box_px=box,
+            drone_box_px=drone_box,
             observed=observed,
             terms=terms,
             terminated=lost_limit_hit,
@@ -447,6 +455,7 @@ class ChaseEnv(gym.Env[np.ndarray, np.ndarray]):
             "occluded": o.occluded,
             "steps_lost": self._steps_lost,
             "true_box_px": o.box_px,
+            "drone_box_px": o.drone_box_px,
             "observed_box_px": o.observed.box_px,
             "detection_confidence": o.observed.confidence,
             "detector_latency_ms": o.observed.latency_ms,
@@ -572,6 +581,7 @@ class ChaseEnv(gym.Env[np.ndarray, np.ndarray]):
             time_s=self.time_s,
             scenario=self.scenario,
             true_box=self._normalised(o.box_px),
+            drone_box=self._normalised(o.drone_box_px),
             observed_box=self._normalised(o.observed.box_px),
             detection_confidence=o.observed.confidence,
             detector_latency_ms=o.observed.latency_ms,

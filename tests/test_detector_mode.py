@@ -54,7 +54,15 @@ def test_frames_go_to_the_detector_and_both_boxes_come_back(weights: Path, tmp_p
         # An untrained head scores every cell near its 0.01 prior: 0.005 gives boxes.
         env = ChaseEnv(detector_config(url, threshold=0.005))
         state, info = env.reset()
-        assert info["true_box_px"] is not None
+        hull, drone = info["true_box_px"], info["drone_box_px"]
+        assert hull is not None and drone is not None
+        # The drone's own pixels lie within its projected hull (a pixel of slack each side),
+        # and the drawn box is never the wider one: that is why the labels are the pixels.
+        assert drone[0] >= hull[0] - 1 and drone[1] >= hull[1] - 1
+        assert drone[2] <= hull[2] + 1 and drone[3] <= hull[3] + 1
+        assert (drone[2] - drone[0]) * (drone[3] - drone[1]) <= (hull[2] - hull[0]) * (
+            hull[3] - hull[1]
+        )
         seen = info["observed_box_px"]
         assert seen is not None and info["detection_confidence"] is not None
         w, h = CAMERA["width"], CAMERA["height"]
@@ -66,7 +74,8 @@ def test_frames_go_to_the_detector_and_both_boxes_come_back(weights: Path, tmp_p
         # The same flight under the exact oracle scores the same reward: the reward
         # judges the true box, not the (here meaningless) detection.
         oracle = ChaseEnv(detector_config(url).model_copy(update={"observation_mode": "oracle"}))
-        oracle.reset()
+        _, oracle_info = oracle.reset()
+        assert oracle_info["drone_box_px"] is None  # no frame is rendered to find it in
         _, oracle_reward, *_ = oracle.step([0.0, 0.0, 0.0, 0.0])
         oracle.close()
         assert reward == oracle_reward
@@ -88,6 +97,7 @@ def test_outage_is_a_503_naming_the_detector_and_recovery_follows(
         with LocalDetectorServer(weights, log_path=tmp_path / "det.log", port=port):
             result = client.reset(env_id, seed=1)
             assert result.info.true_box is not None
+            assert result.info.drone_box is not None  # on the wire too
             step = client.step(env_id, [0.0, 0.0, 0.0, 0.0])
             assert step.info.detector_latency_ms is not None
             assert step.info.detector_latency_ms > 0.0

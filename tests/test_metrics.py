@@ -232,3 +232,33 @@ def test_detection_rate_scores_observed_boxes_against_true_boxes() -> None:
     assert detection_rate(trace) == pytest.approx(2 / 3)
     trace.true_box = np.zeros((0, 4))  # an old trace without true boxes
     assert detection_rate(trace) is None
+
+
+def test_drone_detection_rate_scores_the_same_boxes_against_the_drones_pixels(
+    tmp_path: Path,
+) -> None:
+    from trainer_client.metrics import detection_rate
+
+    trace = make_trace([True, True, True, False])
+    # A drone 3 units across, boxed exactly; its hull box one unit wider on each side
+    # (IoU 9/25: a miss against the hull), the drone's pixels found on two of the three
+    # in-view steps.
+    trace.box = np.array([[10.0, 10.0, 13.0, 13.0]] * 4)
+    trace.true_box = np.array([[9.0, 9.0, 14.0, 14.0]] * 3 + [[np.nan] * 4])
+    trace.drone_box = np.array([[10.0, 10.0, 13.0, 13.0]] * 2 + [[np.nan] * 4] * 2)
+    metrics = episode_metrics(trace)
+    assert metrics.detection_rate == 0.0
+    assert metrics.drone_detection_rate == 1.0  # over the two steps that had a drone box
+    assert detection_rate(trace, trace.drone_box) == 1.0
+    oracle = make_trace([True, True])  # oracle mode: no drone boxes at all
+    assert episode_metrics(oracle).drone_detection_rate is None
+    # Scenario figures weigh each episode by its in-view steps, None where none had one.
+    other = make_trace([True])
+    other.box = np.array([[10.0, 10.0, 13.0, 13.0]])
+    other.true_box = other.drone_box = np.array([[50.0, 50.0, 53.0, 53.0]])  # a miss
+    summary = scenario_metrics([metrics, episode_metrics(other)])
+    assert summary.drone_detection_rate == pytest.approx(3 / 4)
+    assert scenario_metrics([episode_metrics(oracle)]).drone_detection_rate is None
+    path = tmp_path / "trace.npz"
+    trace.save(path)
+    np.testing.assert_array_equal(EpisodeTrace.load(path).drone_box, trace.drone_box)

@@ -220,3 +220,22 @@ def test_moving_average_is_trailing() -> None:
     np.testing.assert_allclose(moving_average(np.array([0.0, 2, 4, 6]), 2), [0, 1, 3, 5])
     assert len(moving_average(np.array([]), 5)) == 0
     np.testing.assert_allclose(moving_average(np.array([1.0, 3.0]), 10), [1, 2])
+
+
+def test_detector_mode_reports_both_detection_rates(tmp_path: Path) -> None:
+    """Against the hull box (SPEC §2) and against the drone's own pixels, per scenario."""
+    trace = make_trace("straight", "ddpg", 4, 4, seed=1)
+    trace.box = np.tile([0.10, 0.10, 0.13, 0.13], (4, 1))
+    trace.true_box = np.tile([0.09, 0.09, 0.14, 0.14], (4, 1))  # a pixel wider: IoU 0.36
+    trace.drone_box = np.array([[0.10, 0.10, 0.13, 0.13]] * 3 + [[0.5, 0.5, 0.53, 0.53]])
+    config = EvalConfig(
+        sims=["http://127.0.0.1:1"], obs="detector", detector="http://127.0.0.1:2", out=tmp_path
+    )
+    traces = {"ddpg": [trace]}
+    md = write_report(tmp_path, summarise(config, traces), traces, None).read_text()
+    assert "detection rate % (hull / drone's pixels)" in md
+    assert row_of(md, "### ddpg", "straight")[-1] == "0.0 / 75.0"
+
+
+def test_oracle_mode_reports_no_detection_rate(full_report: Path) -> None:
+    assert "detection rate" not in (full_report / "report.md").read_text()

@@ -35,6 +35,7 @@ from shared_schemas.config import (
 from shared_schemas.sim import StepResult
 from trainer_client.metrics import (
     TRACE_ARRAYS,
+    TRUTH_ARRAYS,
     EpisodeMetrics,
     EpisodeTrace,
     episode_metrics,
@@ -185,7 +186,7 @@ class _Recorder:
 
     @classmethod
     def new(cls) -> _Recorder:
-        return cls({name: [] for name in (*TRACE_ARRAYS, "true_box")})
+        return cls({name: [] for name in (*TRACE_ARRAYS, *TRUTH_ARRAYS)})
 
     def add(self, result: StepResult, action: np.ndarray, value: float) -> None:
         c, info, terms, obs = self.columns, result.info, result.reward_terms, result.observation
@@ -200,14 +201,16 @@ class _Recorder:
         c["intruder_xyz"].append(info.intruder.position)
         c["chaser_yaw"].append(info.chaser.rpy[2])
         c["box"].append((obs.x_low, obs.y_low, obs.x_high, obs.y_high))
-        t = info.true_box
-        c["true_box"].append((t.x_low, t.y_low, t.x_high, t.y_high) if t else (np.nan,) * 4)
+        for name, t in (("true_box", info.true_box), ("drone_box", info.drone_box)):
+            c[name].append((t.x_low, t.y_low, t.x_high, t.y_high) if t else (np.nan,) * 4)
         c["action"].append(action)
         c["value"].append(value)
 
     def array(self, name: str) -> np.ndarray:
         dtype = bool if name == "visible" else np.float64
-        width = {"chaser_xyz": 3, "intruder_xyz": 3, "box": 4, "true_box": 4, "action": 4}.get(name)
+        width = {"chaser_xyz": 3, "intruder_xyz": 3, "box": 4, "action": 4}.get(name)
+        if name in TRUTH_ARRAYS:
+            width = 4
         values = np.asarray(self.columns[name], dtype=dtype)
         return values.reshape(-1, width) if width else values
 
@@ -232,6 +235,7 @@ class _Recorder:
             action=a("action"),
             value=a("value"),
             true_box=a("true_box"),
+            drone_box=a("drone_box"),
         )
 
 

@@ -13,7 +13,11 @@ on hand-made traces. Definitions:
   the intruder has flown so far), in metres, over the steps flown;
 * detection rate: the share of steps with the intruder in view whose observed box
   matches the true box at IoU ≥ 0.5 (1 by construction with oracle observations;
-  the detector's figure in detector mode);
+  the detector's figure in detector mode). The true box is the projected hull, as
+  SPEC §2 has it; the drone detection rate scores the same boxes against the box of
+  the drone's own rendered pixels instead, which is what the detector's labels are and
+  its model card scores (the hull box is up to a pixel wider on each side, a large
+  share of a box 3 px tall);
 * value error: mean |G_t − Q(s_t, a_t)|, G_t the discounted return-to-go (bootstrapped
   with the critic's value of the next state when the episode was cut by its step
   limit), in the reward the critic learned (the paper's plus the training offset).
@@ -46,6 +50,8 @@ TRACE_ARRAYS = (
     "action",
     "value",
 )
+TRUTH_ARRAYS = ("true_box", "drone_box")
+"""Per-step boxes the observed ``box`` is scored against (NaN rows: none that step)."""
 
 
 @dataclass
@@ -77,6 +83,8 @@ class EpisodeTrace:
     frames: dict[int, str] = field(default_factory=dict)
     true_box: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))
     """The oracle box per step (NaN where not visible), to score the observed ``box``."""
+    drone_box: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))
+    """The box of the drone's rendered pixels per step (NaN where none: oracle mode)."""
 
     @property
     def steps(self) -> int:
@@ -93,7 +101,7 @@ class EpisodeTrace:
             "value_offset": self.value_offset,
             "frames": {str(k): v for k, v in self.frames.items()},
         }
-        arrays = {name: getattr(self, name) for name in (*TRACE_ARRAYS, "true_box")}
+        arrays = {name: getattr(self, name) for name in (*TRACE_ARRAYS, *TRUTH_ARRAYS)}
         np.savez_compressed(path, meta=np.array(json.dumps(meta)), **arrays)
 
     @classmethod
@@ -101,9 +109,12 @@ class EpisodeTrace:
         with np.load(path) as data:
             meta: dict[str, Any] = json.loads(str(data["meta"]))
             arrays = {name: data[name] for name in TRACE_ARRAYS}
-            true_box = data["true_box"] if "true_box" in data else np.zeros((0, 4))
+            # Traces written before a truth array existed load without it.
+            truths: dict[str, Any] = {
+                n: data[n] if n in data else np.zeros((0, 4)) for n in TRUTH_ARRAYS
+            }
         frames = {int(k): v for k, v in meta.pop("frames").items()}
-        return cls(**meta, **arrays, frames=frames, true_box=true_box)
+        return cls(**meta, **arrays, **truths, frames=frames)
 
 
 class EpisodeMetrics(BaseModel):
@@ -124,6 +135,7 @@ class EpisodeMetrics(BaseModel):
     longest_lost_streak: int
     value_error: float | None
     detection_rate: float | None = None
+    drone_detection_rate: float | None = None
 
 
 class SegmentMetrics(BaseModel):
@@ -160,6 +172,7 @@ class ScenarioMetrics(BaseModel):
     longest_lost_streak: int
     mean_value_error: float | None
     detection_rate: float | None = None
+    drone_detection_rate: float | None = None
 
 
 def longest_run(mask: np.ndarray) -> int:
@@ -220,6 +233,7 @@ def episode_metrics(trace: EpisodeTrace, gamma: float = 0.99) -> EpisodeMetrics:
         longest_lost_streak=streak,
         value_error=value_error(trace, gamma),
         detection_rate=detection_rate(trace),
+        drone_detection_rate=detection_rate(trace, trace.drone_box),
     )
 
 
@@ -232,14 +246,19 @@ def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.where(area - inter > 0, inter / np.maximum(area - inter, 1e-12), 0.0)
 
 
-def detection_rate(trace: EpisodeTrace) -> float | None:
-    """Share of in-view steps whose observed box has IoU ≥ 0.5 with the true box."""
-    if len(trace.true_box) != trace.steps:
+def detection_rate(trace: EpisodeTrace, truth: np.ndarray | None = None) -> float | None:
+    """Share of in-view steps whose observed box has IoU ≥ 0.5 with ``truth``.
+
+    ``truth`` is the trace's hull box unless given (``trace.drone_box``); steps where it
+    is NaN do not count, and None means no step had one.
+    """
+    truth = trace.true_box if truth is None else truth
+    if len(truth) != trace.steps:
         return None
-    seen = np.asarray(trace.visible, dtype=bool) & np.isfinite(trace.true_box).all(axis=1)
+    seen = np.asarray(trace.visible, dtype=bool) & np.isfinite(truth).all(axis=1)
     if not seen.any():
         return None
-    return float(np.mean(box_iou(trace.box[seen], trace.true_box[seen]) >= 0.5))
+    return float(np.mean(box_iou(trace.box[seen], truth[seen]) >= 0.5))
 
 
 def trailing_run(mask: np.ndarray) -> int:
@@ -284,8 +303,6 @@ def scenario_metrics(episodes: list[EpisodeMetrics]) -> ScenarioMetrics:
     ttt = sum(e.ttt for e in episodes)
     errors = [e.value_error for e in episodes if e.value_error is not None]
     steps = [max(1, e.steps) for e in episodes]
-    rated = [(e.detection_rate, e.ttt) for e in episodes if e.detection_rate is not None]
-    detection = sum(r * n for r, n in rated) / max(1, sum(n for _, n in rated)) if rated else None
     return ScenarioMetrics(
         scenario=episodes[0].scenario,
         controller=episodes[0].controller,
@@ -308,5 +325,12 @@ def scenario_metrics(episodes: list[EpisodeMetrics]) -> ScenarioMetrics:
         terminated_episodes=sum(e.terminated for e in episodes),
         longest_lost_streak=max(e.longest_lost_streak for e in episodes),
         mean_value_error=float(np.mean(errors)) if errors else None,
-        detection_rate=detection,
+        detection_rate=_in_view_mean([(e.detection_rate, e.ttt) for e in episodes]),
+        drone_detection_rate=_in_view_mean([(e.drone_detection_rate, e.ttt) for e in episodes]),
     )
+
+
+def _in_view_mean(rates: list[tuple[float | None, int]]) -> float | None:
+    """Episodes' rates weighted by their in-view steps (None: no episode had one)."""
+    rated = [(r, n) for r, n in rates if r is not None]
+    return sum(r * n for r, n in rated) / max(1, sum(n for _, n in rated)) if rated else None

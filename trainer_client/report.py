@@ -594,6 +594,11 @@ def _results_table(data: ReportData, controller: str) -> Table:
         "longest lost streak",
         "terminated",
     ]
+    # Under the detector, how often its box matched: against the hull box (SPEC §2) and
+    # against the drone's own pixels (what its labels and model card use).
+    detector = data.metrics.get("config", {}).get("obs") == "detector"
+    if detector:
+        headers.append("detection rate % (hull / drone's pixels)")
     by_scenario = data.entry(controller).get("scenarios", {})
     rows = []
     for name in sorted(by_scenario, key=_scenario_key):
@@ -613,6 +618,9 @@ def _results_table(data: ReportData, controller: str) -> Table:
                 f"{s['terminated_episodes']} / {s['episodes']}",
             ]
         )
+        if detector:
+            rates = (s.get("detection_rate"), s.get("drone_detection_rate"))
+            rows[-1].append(" / ".join(_pct(r) for r in rates))
     return Table(headers, rows)
 
 
