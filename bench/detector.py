@@ -12,6 +12,9 @@ Prints one JSON object:
   rounds: what compiling saves per frame;
 * ``against`` (with ``--against FILE``): a second weights file beside the first at
   160x120, in alternating rounds: what another architecture costs per frame;
+* ``render_mask``: the detector mode's render (RGB and segmentation mask, the drone's
+  box read from it) against the RGB alone, at 160x120 and 320x240, in alternating
+  rounds: what ``drone_box`` costs the vision loop per frame;
 * ``http``: the round trip through ``DetectorClient`` to a real loopback
   ``chaser detector serve`` (1 worker, 1 torch thread), raw RGB and PNG (client-side
   PNG encoding reported apart), the batch endpoint per frame, and the service's own
@@ -198,6 +201,44 @@ def side_by_side(detectors: Mapping[str, Detector], budget_s: float) -> dict[str
     return out
 
 
+def _drone_box_of_render(env: Any, pose: Any) -> object:
+    """What detector mode renders each step: the RGB, the mask, the drone's box in it."""
+    from sim_server.camera import pixel_box
+
+    mask = env.camera.render(env.world.client, pose, segmentation=True)[1]
+    return pixel_box(mask, env.intruder.body)
+
+
+def render_mask(budget_s: float) -> dict[str, Any]:
+    """ms per frame of the detector mode's render (RGB, the segmentation mask and the
+    drone's box from it, for ``drone_box``) against the RGB alone, in alternating rounds,
+    at the vision loop's sizes."""
+    from shared_schemas.config import EnvConfig
+    from sim_server.env import ChaseEnv
+
+    out: dict[str, Any] = {}
+    for w, h in VISION_SIZES:
+        env = ChaseEnv(EnvConfig.model_validate({"camera": {"width": w, "height": h}, "seed": 3}))
+        env.reset()
+        client, pose = env.world.client, env.camera.pose(env.chaser.read())
+        medians = alternating(
+            {
+                "rgb": functools.partial(env.camera.render, client, pose),
+                "rgb_and_mask": functools.partial(_drone_box_of_render, env, pose),
+            },
+            budget_s,
+        )
+        env.close()
+        rgb, both = statistics.median(medians["rgb"]), statistics.median(medians["rgb_and_mask"])
+        out[f"{w}x{h}"] = {
+            "rgb_median_ms": round(rgb, 3),
+            "rgb_and_mask_median_ms": round(both, 3),
+            "mask_to_rgb": round(both / rgb, 3),
+            "rounds_ms": medians,
+        }
+    return out
+
+
 def vision_loop(url: str, steps: int) -> dict[str, Any]:
     """Env steps/s of one sim env (one sim worker's loop): physics, render, detect over
     HTTP, observe; beside the same env under the oracle (no frame at all), and in the
@@ -299,6 +340,7 @@ def main() -> None:
         with LocalDetectorServer(path) as url:
             http = over_http(url, args.budget)
             vision = vision_loop(url, args.vision_steps)
+        mask = render_mask(args.budget)
     small = local["160x120_batch1"]["median_ms"]
     ratios = {
         f"{w}x{h}_round_trip_to_in_process": round(
@@ -329,6 +371,7 @@ def main() -> None:
         "target_160x120_ms": TARGET_160_MS,
         "meets_target_160x120": max(small, drone["edge_head_median_ms"]) <= TARGET_160_MS,
         "vision_loop": vision,
+        "render_mask": mask,
     }
     if compared is not None:
         report["against"] = {"weights": str(args.against), **compared}

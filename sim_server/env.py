@@ -389,7 +389,8 @@ class ChaseEnv(gym.Env[np.ndarray, np.ndarray]):
         distance = math.dist(chaser.position, intruder.position)
         frame, drone_box = None, None
         if self.observer.needs_frame:
-            # The mask costs ~4 % of the render; it scores the detector on its own labels.
+            # The mask costs the render a few per cent at most (bench/detector.py's
+            # render_mask); it scores the detector on its own labels.
             frame, mask = self.camera.render(self.world.client, pose, segmentation=True)
             if visible and mask is not None:
                 drone_box = pixel_box(mask, self.intruder.body)
