@@ -25,12 +25,18 @@ from trainer_client.evaluate import (
     run_scenario,
 )
 from trainer_client.local_server import LocalSimServer
+from trainer_client.metrics import EpisodeTrace
 from trainer_client.pid import PIDController
 from trainer_client.policy import SHIPPED_POLICY, PolicyError, load_policy
 
 # The shipped policy must track at least this well where the PID does (short check;
 # the README's results table has the full evaluation).
 SHIPPED_MIN_ACCURACY = 0.9
+DRONE_DETECTION_FLOOR = 0.8
+"""Of a 60-step PID chase in detector mode at 320x240, the frames where the shipped
+detector's box matches the drone's own pixels: measured 91.7 % (against the hull box
+75 %), 11 m behind; the README's detector-mode table has 93-96 % on the scenarios flown
+9-16 m behind."""
 
 
 @pytest.fixture(scope="module")
@@ -165,3 +171,27 @@ def test_evaluation_fails_loudly_when_a_sim_server_dies(sim: str) -> None:
             run_scenario([url, sim], scenario, 0, [KillsItsServer()], EVAL_SEED)
     finally:
         doomed.stop()
+
+
+def test_detector_mode_scores_the_detector_against_both_boxes(sim: str, tmp_path: Path) -> None:
+    """A real detector service (the shipped weights) and rendered frames: the trace keeps
+    the drone's own box beside the hull's, and the metrics score the detector on both."""
+    path = tmp_path / "line.json"
+    waypoints = [{"t": 0, "x": 30, "y": 0, "z": 10}, {"t": 6, "x": 60, "y": 0, "z": 10}]
+    path.write_text(json.dumps({"waypoints": waypoints}))
+    out = tmp_path / "eval"
+    done = _eval(
+        sim, out, "--policy", "pid", "--obs", "detector", "--scenario", f"custom:{path}",
+        "--episodes", "1",
+    )  # fmt: skip
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
+    episode = json.loads((out / "metrics.json").read_text())["controllers"]["pid"]["episodes"][0]
+    assert episode["steps"] == 60
+    assert episode["drone_detection_rate"] >= DRONE_DETECTION_FLOOR
+    assert episode["detection_rate"] is not None
+    trace = EpisodeTrace.load(next((out / "traces").glob("*.npz")))
+    in_view = trace.visible & np.isfinite(trace.true_box).all(axis=1)
+    found = np.isfinite(trace.drone_box).all(axis=1)
+    assert found[in_view].mean() >= 0.9  # the drone's pixels are there wherever its hull is
+    assert not found[~in_view].any()
+    assert "drone's pixels" in (out / "report.md").read_text()

@@ -178,6 +178,11 @@ def policy_and_env(config: EvalConfig) -> tuple[Controller, EvalConfig]:
     return policy, config
 
 
+_COLUMN_WIDTHS = {"chaser_xyz": 3, "intruder_xyz": 3, "box": 4, "action": 4}
+_COLUMN_WIDTHS.update(dict.fromkeys(TRUTH_ARRAYS, 4))
+"""Values per step of the recorder's vector columns (the rest hold one)."""
+
+
 @dataclass
 class _Recorder:
     """Per-step lists of one episode, turned into an ``EpisodeTrace`` at its end."""
@@ -208,9 +213,7 @@ class _Recorder:
 
     def array(self, name: str) -> np.ndarray:
         dtype = bool if name == "visible" else np.float64
-        width = {"chaser_xyz": 3, "intruder_xyz": 3, "box": 4, "action": 4}.get(name)
-        if name in TRUTH_ARRAYS:
-            width = 4
+        width = _COLUMN_WIDTHS.get(name)
         values = np.asarray(self.columns[name], dtype=dtype)
         return values.reshape(-1, width) if width else values
 
