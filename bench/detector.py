@@ -201,14 +201,6 @@ def side_by_side(detectors: Mapping[str, Detector], budget_s: float) -> dict[str
     return out
 
 
-def _drone_box_of_render(env: Any, pose: Any) -> object:
-    """What detector mode renders each step: the RGB, the mask, the drone's box in it."""
-    from sim_server.camera import pixel_box
-
-    mask = env.camera.render(env.world.client, pose, segmentation=True)[1]
-    return pixel_box(mask, env.intruder.body)
-
-
 def render_mask(budget_s: float) -> dict[str, Any]:
     """ms per frame of the detector mode's render (RGB, the segmentation mask and the
     drone's box from it, for ``drone_box``) against the RGB alone, in alternating rounds,
@@ -224,7 +216,9 @@ def render_mask(budget_s: float) -> dict[str, Any]:
         medians = alternating(
             {
                 "rgb": functools.partial(env.camera.render, client, pose),
-                "rgb_and_mask": functools.partial(_drone_box_of_render, env, pose),
+                "rgb_and_mask": functools.partial(
+                    env.camera.render_with_box, client, pose, env.intruder.body
+                ),
             },
             budget_s,
         )

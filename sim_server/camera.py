@@ -162,3 +162,12 @@ class PinholeCamera:
         rgb[(rgb == 255).all(axis=2)] = SKY_RGB
         mask = np.asarray(seg).reshape(self.height, self.width) if segmentation else None
         return rgb, mask
+
+    def render_with_box(
+        self, client: int, pose: CameraPose, body: int
+    ) -> tuple[np.ndarray, PixelBox | None]:
+        """RGB frame and the box of ``body``'s own pixels in it, from one render (the
+        mask costs the render a few per cent at most: bench/detector.py's render_mask)."""
+        rgb, mask = self.render(client, pose, segmentation=True)
+        assert mask is not None
+        return rgb, pixel_box(mask, body)

@@ -44,7 +44,7 @@ from shared_schemas.sim import (
     StepResult,
 )
 from sim_server.airframe import load_airframe
-from sim_server.camera import PinholeCamera, PixelBox, pixel_box
+from sim_server.camera import PinholeCamera, PixelBox
 from sim_server.errors import DetectorUnavailable, EpisodeOver, InvalidConfig
 from sim_server.flight_controller import GuidedController, wrap_angle
 from sim_server.intruder import IntruderPath, MixedPath, Reference, build_path
@@ -389,11 +389,9 @@ class ChaseEnv(gym.Env[np.ndarray, np.ndarray]):
         distance = math.dist(chaser.position, intruder.position)
         frame, drone_box = None, None
         if self.observer.needs_frame:
-            # The mask costs the render a few per cent at most (bench/detector.py's
-            # render_mask); it scores the detector on its own labels.
-            frame, mask = self.camera.render(self.world.client, pose, segmentation=True)
-            if visible and mask is not None:
-                drone_box = pixel_box(mask, self.intruder.body)
+            # The drone's own box scores the detector on its own labels.
+            frame, drawn = self.camera.render_with_box(self.world.client, pose, self.intruder.body)
+            drone_box = drawn if visible else None
         try:
             observed = self.observer.observe(box, distance, frame, self._noise_rng)
         except DetectorUnavailable:

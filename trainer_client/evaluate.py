@@ -179,7 +179,7 @@ def policy_and_env(config: EvalConfig) -> tuple[Controller, EvalConfig]:
 
 
 _COLUMN_WIDTHS = {"chaser_xyz": 3, "intruder_xyz": 3, "box": 4, "action": 4}
-_COLUMN_WIDTHS.update(dict.fromkeys(TRUTH_ARRAYS, 4))
+_COLUMN_WIDTHS |= dict.fromkeys(TRUTH_ARRAYS, 4)
 """Values per step of the recorder's vector columns (the rest hold one)."""
 
 
@@ -206,7 +206,8 @@ class _Recorder:
         c["intruder_xyz"].append(info.intruder.position)
         c["chaser_yaw"].append(info.chaser.rpy[2])
         c["box"].append((obs.x_low, obs.y_low, obs.x_high, obs.y_high))
-        for name, t in (("true_box", info.true_box), ("drone_box", info.drone_box)):
+        for name in TRUTH_ARRAYS:  # StepInfo's boxes of the same names
+            t = getattr(info, name)
             c[name].append((t.x_low, t.y_low, t.x_high, t.y_high) if t else (np.nan,) * 4)
         c["action"].append(action)
         c["value"].append(value)
