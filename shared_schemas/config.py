@@ -197,6 +197,45 @@ class OracleNoise(WireModel):
         return self
 
 
+class TrackHysteresis(WireModel):
+    """Hysteresis in time for detected boxes: a box next to the one taken the frame
+    before is taken down to a lower confidence.
+
+    Why: a drone's confidence dips from frame to frame (blur, a darker background, a
+    pixel of aliasing) while it stays where it was, and a false alarm seldom appears
+    right where the drone just was. So, as Canny's two thresholds do along an edge, a
+    frame without a box above the detector's threshold may take a weaker box that
+    continues the track; a box above the threshold always wins, wherever it is.
+    ``detector_service.track.BoxTrack`` applies it (the sim's ``detector`` mode and the
+    MAVLink bridge's detector source).
+    """
+
+    threshold: FiniteFloat | None = Field(
+        None,
+        gt=0.0,
+        lt=1.0,
+        description="lowest confidence of a box that continues the track; null: off, "
+        "every frame on its own",
+    )
+    gate: FiniteFloat = Field(
+        2.0,
+        gt=0.0,
+        le=100.0,
+        description="a box continues the track when its centre lies within this many of "
+        "the previous box's longer sides (at least min_gate_px) of the previous centre",
+    )
+    min_gate_px: FiniteFloat = Field(
+        4.0, ge=0.0, le=10_000.0, description="least gate radius, pixels"
+    )
+    max_steps: int = Field(
+        10,
+        ge=1,
+        le=10_000,
+        description="most frames in a row the track goes on with weak boxes alone; then "
+        "it needs a box above the detector's threshold again",
+    )
+
+
 class DetectorLink(WireModel):
     """Where the ``detector`` observation mode sends its frames."""
 
@@ -210,6 +249,14 @@ class DetectorLink(WireModel):
     threshold: FiniteFloat | None = Field(
         None, gt=0.0, lt=1.0, description="confidence threshold; null: the model's default"
     )
+    track: TrackHysteresis = TrackHysteresis()
+
+    @model_validator(mode="after")
+    def _track_below_threshold(self) -> Self:
+        low = self.track.threshold
+        if low is not None and self.threshold is not None and low >= self.threshold:
+            raise ValueError("track.threshold: must lie below threshold")
+        return self
 
 
 class EnvConfig(WireModel):

@@ -290,6 +290,7 @@ class ChaseEnv(gym.Env[np.ndarray, np.ndarray]):
         self.step_count = 0
         self.time_s = 0.0
         self._done = False
+        self.observer.reset()
         outcome = self._observe()
         self._history[:] = np.asarray(outcome.observation, dtype=np.float32)
         self._outcome = outcome

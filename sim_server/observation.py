@@ -9,21 +9,27 @@ perception. What the policy *sees* is the observed box made here:
   (``OracleNoise``: edge jitter proportional to the box size, and a miss rate by
   distance), drawn from the env's own noise generator so a seeded env repeats;
 * ``DetectorObserver``: the rendered frame sent to the detector service; the most
-  confident box wins. A detector that cannot be reached raises ``DetectorUnavailable``
-  (503, naming its URL) instead of passing an empty box off as "not seen".
+  confident box wins (or, with ``DetectorLink.track`` set, a weaker box where the
+  drone was the frame before: ``detector_service.track``). A detector that cannot
+  be reached raises ``DetectorUnavailable`` (503, naming its URL) instead of
+  passing an empty box off as "not seen".
 """
 
 from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
 from shared_schemas.config import DetectorLink, OracleNoise
+from shared_schemas.detector import DetectedBox, DetectorInfo
 from sim_server.camera import PixelBox
 from sim_server.errors import DetectorRefused, DetectorUnavailable
+
+if TYPE_CHECKING:
+    from detector_service.track import BoxTrack
 
 
 @dataclass(frozen=True, slots=True)
@@ -47,6 +53,9 @@ class Observer(Protocol):
     @property
     def needs_frame(self) -> bool: ...
 
+    def reset(self) -> None:
+        """Forget what earlier episodes saw."""
+
 
 def miss_probability(points: list[tuple[float, float]], distance_m: float) -> float:
     """Linear between the (distance, probability) points, flat beyond the ends."""
@@ -67,6 +76,9 @@ class OracleObserver:
         self.width = width
         self.height = height
         self.exact = noise.edge_jitter == 0.0 and not any(q > 0 for _, q in noise.miss_rate)
+
+    def reset(self) -> None:
+        """Nothing to forget: every box is drawn afresh."""
 
     def observe(
         self,
@@ -93,17 +105,19 @@ class OracleObserver:
 
 
 class BoxDetector(Protocol):
-    """What the detector observer needs of a client: frame in, (box, confidence) out."""
+    """What the detector observer needs of a client: the model's default threshold, and
+    a frame's boxes down to a confidence, most confident first."""
 
     url: str
 
-    def best_box(
-        self, image_rgb: np.ndarray, threshold: float | None
-    ) -> tuple[PixelBox, float] | None: ...
+    def info(self) -> DetectorInfo: ...
+
+    def detect(self, image_rgb: np.ndarray, threshold: float | None) -> list[DetectedBox]: ...
 
 
 class DetectorObserver:
-    """The most confident box the detector service finds in the rendered frame."""
+    """The detector service's box of the drone in the rendered frame: its most
+    confident box, or, under ``link.track``, a weaker one continuing the last (``BoxTrack``)."""
 
     needs_frame = True
 
@@ -114,6 +128,11 @@ class DetectorObserver:
 
             client = DetectorClient(link.url, timeout_s=link.timeout_s)
         self.client = client
+        self._track: BoxTrack | None = None
+
+    def reset(self) -> None:
+        if self._track is not None:
+            self._track.reset()
 
     def observe(
         self,
@@ -129,7 +148,8 @@ class DetectorObserver:
 
         start = time.perf_counter()
         try:
-            best = self.client.best_box(frame, self.link.threshold)
+            track = self._track or self._start_track()
+            best = track.choose(self.client.detect(frame, track.request_threshold))
         except ClientUnavailable as exc:
             raise DetectorUnavailable(self.link.url, exc.reason) from exc
         except DetectorRequestError as exc:
@@ -137,7 +157,18 @@ class DetectorObserver:
         latency = 1000.0 * (time.perf_counter() - start)
         if best is None:
             return Observed(None, None, latency)
-        return Observed(best[0], best[1], latency)
+        box = (best.x_low, best.y_low, best.x_high, best.y_high)
+        return Observed(box, best.confidence, latency)
+
+    def _start_track(self) -> BoxTrack:
+        """The track, once the threshold is known: the link's, or the model's own default."""
+        from detector_service.track import BoxTrack
+
+        threshold = self.link.threshold
+        if threshold is None:
+            threshold = self.client.info().model.default_threshold
+        self._track = BoxTrack(self.link.track, threshold)
+        return self._track
 
 
 def make_observer(

@@ -47,6 +47,10 @@ keeps in view, and the share of them the detector's box matches, against the ora
 hull boxes (boxes ~5 px tall). Measured on seed 11: 148 and 77 % over plain scenery
 (77-87 % on seeds 11-13), 149 and 83 % over textured scenery (75-83 % on seeds 11-13;
 with the 30-epoch weights, at seed 12, the PID kept the drone in view in 95 frames)."""
+TRACK_THRESHOLD = 0.15
+WEAK_FRAMES_FLOOR = 1
+"""Frames of that chase (seed 11, plain) boxed from the track under the shipped
+threshold: measured 2, so a track that never took a weak box fails."""
 
 
 @pytest.fixture(scope="module")
@@ -179,3 +183,38 @@ def test_detector_mode_sees_the_intruder_the_pid_chases(detector_url: str, scene
     assert len(true_boxes) >= in_view  # the PID, steered by the detector, kept it in view
     ious = box_iou(np.array(seen_boxes), np.array(true_boxes))
     assert float(np.mean(ious >= 0.5)) >= matched
+
+
+def test_the_track_takes_weak_boxes_on_the_drone_only(detector_url: str) -> None:
+    """``TrackHysteresis`` in a real chase with the shipped weights: the frames whose
+    drone scored under the threshold, boxed from the track, are all on the drone."""
+    threshold = load_weights(DEFAULT_WEIGHTS).config.threshold
+    config = EnvConfig.model_validate(
+        {
+            "camera": {"width": 320, "height": 240},
+            "seed": 11,
+            "scenario": "straight",
+            "max_steps": 150,
+            "observation_mode": "detector",
+            "detector": {"url": detector_url, "track": {"threshold": TRACK_THRESHOLD}},
+        }
+    )
+    env = ChaseEnv(config)
+    pid = PIDController()
+    state, info = env.reset()
+    pid.reset(0)
+    weak: list[tuple[float, float, float, float] | None] = []
+    for _ in range(config.max_steps):
+        state, _, terminated, truncated, info = env.step(pid.act(state[None])[0])
+        confidence = info["detection_confidence"]
+        if confidence is not None and confidence < threshold:
+            assert confidence >= TRACK_THRESHOLD
+            drone = info["drone_box_px"]
+            weak.append(drone)
+            assert drone is not None  # a weak box where no drone is: the track went astray
+            iou = box_iou(np.array([info["observed_box_px"]]), np.array([drone]))[0]
+            assert iou > 0.0
+        if terminated or truncated:
+            break
+    env.close()
+    assert len(weak) >= WEAK_FRAMES_FLOOR

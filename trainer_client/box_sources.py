@@ -17,13 +17,17 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import cv2
 import numpy as np
 
+from shared_schemas.config import TrackHysteresis
 from shared_schemas.sim import ErrorBody, VehicleList, VehicleStatus
 from trainer_client.sim_client import SimClient, SimClientError, SimUnavailable
+
+if TYPE_CHECKING:
+    from detector_service.track import BoxTrack
 
 Box4 = tuple[float, float, float, float]
 
@@ -155,31 +159,45 @@ class CameraFrames:
 
 
 class DetectorBoxes:
-    """Frames to the detector service; its most confident box, normalised."""
+    """Frames to the detector service; its box of the drone, normalised: the most
+    confident, or under ``track`` a weaker one continuing the last (``BoxTrack``)."""
 
     name = "detector"
 
-    def __init__(self, frames: FrameSource, detector_url: str, threshold: float | None = None):
+    def __init__(
+        self,
+        frames: FrameSource,
+        detector_url: str,
+        threshold: float | None = None,
+        track: TrackHysteresis | None = None,
+    ):
         from detector_service.client import DetectorClient
 
         self.frames = frames
         self.detector = DetectorClient(detector_url)
         self.threshold = threshold
+        self.hysteresis = track or TrackHysteresis()
+        self._track: BoxTrack | None = None
 
     def read(self) -> BoxReading:
         from detector_service.client import DetectorClientError
+        from detector_service.track import BoxTrack
 
         frame = self.frames.grab()
         seen_at = time.monotonic()
         try:
-            best = self.detector.best_box(frame, self.threshold)
+            if self._track is None:
+                threshold = self.threshold
+                if threshold is None:
+                    threshold = self.detector.info().model.default_threshold
+                self._track = BoxTrack(self.hysteresis, threshold)
+            best = self._track.choose(self.detector.detect(frame, self._track.request_threshold))
         except DetectorClientError as exc:
             raise BoxSourceError(str(exc)) from exc
         if best is None:
             return BoxReading(None, seen_at)
-        (x0, y0, x1, y1), _ = best
         h, w = frame.shape[:2]
-        return BoxReading((x0 / w, y0 / h, x1 / w, y1 / h), seen_at)
+        return BoxReading(best.normalised(w, h), seen_at)
 
     def close(self) -> None:
         self.frames.close()

@@ -10,7 +10,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import get_args
 
-from shared_schemas.config import Scenery
+from shared_schemas.config import Scenery, TrackHysteresis
 
 
 def add_commands(subparsers: argparse._SubParsersAction) -> None:
@@ -100,6 +100,12 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
     fly.add_argument("--env", help="env id of the sim's vehicle (default: its only one)")
     fly.add_argument("--camera", help="camera device for --detector (0, /dev/video2, rtsp://...)")
     fly.add_argument("--detector", help="detector service URL: boxes from frames")
+    fly.add_argument(
+        "--track-threshold",
+        type=float,
+        help="with --detector: a box next to the last one is taken down to this "
+        "confidence (hysteresis, see TrackHysteresis; default off)",
+    )
     fly.add_argument("--altitude", type=float, default=15.0, help="takeoff height, m")
     fly.add_argument("--rate", type=float, default=10.0, help="setpoints per second (10-20)")
     fly.add_argument("--duration", type=float, help="seconds of chase (default: until Ctrl-C)")
@@ -291,17 +297,18 @@ def _fly(args: argparse.Namespace) -> int:
             duration_s=args.duration,
             land_wait_s=args.land_wait,
         )
+        track = TrackHysteresis(threshold=args.track_threshold)
         controller, env = flight_controller(args.policy)
         source: BoxSource
         if args.sim:
             env_id = args.env or find_vehicle_env(args.sim)
             if args.detector:
-                source = DetectorBoxes(SimFrames(args.sim, env_id), args.detector)
+                source = DetectorBoxes(SimFrames(args.sim, env_id), args.detector, track=track)
             else:
                 source = SimOracleBoxes(args.sim, env_id)
         else:
             frames: FrameSource = CameraFrames(args.camera)
-            source = DetectorBoxes(frames, args.detector)
+            source = DetectorBoxes(frames, args.detector, track=track)
     except (ValidationError, PolicyError, BoxSourceError) as exc:
         print(f"chaser fly: {exc}")
         return 2

@@ -1,0 +1,70 @@
+"""Which of a frame's boxes is the drone, given the box taken the frame before.
+
+A detector scores each frame on its own, so a drone whose confidence dips under the
+threshold for a frame is "not seen" although it sits where it was. ``BoxTrack``
+keeps the box it took last and, in a frame with no box above the detector's
+threshold, takes the most confident box at or above ``TrackHysteresis.threshold``
+whose centre lies within the gate of the last box's centre (see
+``shared_schemas.config.TrackHysteresis`` for why). A box above the detector's
+threshold always wins, so the track only fills the detector's gaps and never hides a
+confident box elsewhere. After ``max_steps`` weak boxes in a row the track needs a
+confident box again, so it cannot follow a false alarm for long. A track threshold
+at or above the detector's takes no weak box (there is none between the two).
+
+Ask the detector for boxes down to ``request_threshold`` (the lower of the two) and
+give them, most confident first, to ``choose``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+from shared_schemas.config import TrackHysteresis
+from shared_schemas.detector import DetectedBox
+
+
+class BoxTrack:
+    """One drone's track across the frames of one camera; ``reset`` between episodes."""
+
+    def __init__(self, hysteresis: TrackHysteresis, threshold: float) -> None:
+        self.hysteresis = hysteresis
+        self.threshold = threshold
+        self._last: DetectedBox | None = None
+        self._weak_steps = 0
+
+    @property
+    def request_threshold(self) -> float:
+        """The confidence down to which the detector should return boxes."""
+        low = self.hysteresis.threshold
+        return self.threshold if low is None else min(low, self.threshold)
+
+    def reset(self) -> None:
+        self._last = None
+        self._weak_steps = 0
+
+    def choose(self, boxes: Sequence[DetectedBox]) -> DetectedBox | None:
+        """This frame's box of the drone (None: not seen); ``boxes`` most confident first."""
+        chosen: DetectedBox | None = None
+        if boxes and boxes[0].confidence >= self.threshold:
+            chosen = boxes[0]
+            self._weak_steps = 0
+        elif self._last is not None and self._weak_steps < self.hysteresis.max_steps:
+            chosen = next((b for b in boxes if self._continues(b)), None)
+            self._weak_steps += 1
+        self._last = chosen
+        if chosen is None:
+            self._weak_steps = 0
+        return chosen
+
+    def _continues(self, box: DetectedBox) -> bool:
+        last = self._last
+        assert last is not None
+        low = self.hysteresis.threshold
+        if low is None or box.confidence < low:
+            return False
+        side = max(last.x_high - last.x_low, last.y_high - last.y_low)
+        radius = max(self.hysteresis.gate * side, self.hysteresis.min_gate_px)
+        dx = (box.x_low + box.x_high - last.x_low - last.x_high) / 2.0
+        dy = (box.y_low + box.y_high - last.y_low - last.y_high) / 2.0
+        return math.hypot(dx, dy) <= radius
