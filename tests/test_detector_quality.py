@@ -23,10 +23,13 @@ from detector_service.local_server import LocalDetectorServer
 from detector_service.model import count_parameters, load_weights
 from detector_service.settings import DEFAULT_WEIGHTS
 from detector_service.train import add_arguments
-from shared_schemas.config import EnvConfig
+from shared_schemas.config import EnvConfig, TrackHysteresis
 from sim_server.env import ChaseEnv
+from trainer_client.box_sources import DetectorBoxes, SimFrames
+from trainer_client.local_server import LocalSimServer
 from trainer_client.metrics import box_iou
 from trainer_client.pid import PIDController
+from trainer_client.sim_client import SimClient
 
 FRESH_SEED = 90_210
 """Never used by ``make detector`` (seed 0) or any other test."""
@@ -218,3 +221,27 @@ def test_the_track_takes_weak_boxes_on_the_drone_only(detector_url: str) -> None
             break
     env.close()
     assert len(weak) >= WEAK_FRAMES_FLOOR
+
+
+def test_the_bridges_detector_source_boxes_the_sims_intruder(
+    detector_url: str, tmp_path: Path
+) -> None:
+    """``chaser fly --sim URL --detector URL``'s box source: the sim's JPEG frame, the
+    shipped weights over HTTP, the model's own threshold from ``GET /v1/info``."""
+    config = EnvConfig.model_validate(
+        {"camera": {"width": 320, "height": 240}, "seed": 11, "scenario": "straight"}
+    )
+    with LocalSimServer(log_path=tmp_path / "sim.log") as sim_url, SimClient(sim_url) as sim:
+        env_id = sim.create_env(config).env_id
+        truth = sim.reset(env_id, seed=11).info.true_box
+        assert truth is not None
+        source = DetectorBoxes(
+            SimFrames(sim_url, env_id), detector_url, track=TrackHysteresis(threshold=0.15)
+        )
+        try:
+            reading = source.read()
+        finally:
+            source.close()
+    assert reading.box is not None
+    hull = [truth.x_low, truth.y_low, truth.x_high, truth.y_high]
+    assert box_iou(np.array([reading.box]), np.array([hull]))[0] >= 0.5

@@ -74,6 +74,12 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
         "default: start one on loopback with the shipped weights",
     )
     ev.add_argument(
+        "--track-threshold",
+        type=float,
+        help="for --obs detector: a box next to the last one is taken down to this "
+        "confidence (TrackHysteresis; default: the env config's, off)",
+    )
+    ev.add_argument(
         "--scenario",
         default="all",
         help="NAME, all, mixed, endurance or custom:FILE.json; comma-separated for several",
@@ -218,6 +224,8 @@ def _train(args: argparse.Namespace) -> int:
 
 
 def _eval(args: argparse.Namespace) -> int:
+    from pydantic import ValidationError
+
     from trainer_client.evaluate import EvalConfig, EvalError, evaluate
     from trainer_client.policy import PolicyError
 
@@ -232,6 +240,8 @@ def _eval(args: argparse.Namespace) -> int:
         "train_run": args.train_run,
         "frames": not args.no_frames,
     }
+    if args.track_threshold is not None:
+        fields["track_threshold"] = args.track_threshold
     if args.seed is not None:
         fields["seed"] = args.seed
     with sim_urls(args.sim) as urls, detector_url(args.detector, args.obs) as detector:
@@ -239,7 +249,7 @@ def _eval(args: argparse.Namespace) -> int:
             fields["detector"] = detector
         try:
             metrics = evaluate(EvalConfig.model_validate({**fields, "sims": urls}))
-        except (EvalError, PolicyError) as exc:
+        except (ValidationError, EvalError, PolicyError) as exc:
             print(f"chaser eval: {exc}")
             return 2
     per_scenario = {name: entry["scenarios"] for name, entry in metrics["controllers"].items()}
