@@ -3,13 +3,12 @@
 A detector scores each frame on its own, so a drone whose confidence dips under the
 threshold for a frame is "not seen" although it sits where it was. ``BoxTrack``
 keeps the box it took last and, in a frame with no box above the detector's
-threshold, takes the most confident box at or above ``TrackHysteresis.threshold``
-whose centre lies within the gate of the last box's centre (see
+threshold, takes the most confident box at or above ``threshold_fraction`` of that
+threshold whose centre lies within the gate of the last box's centre (see
 ``shared_schemas.config.TrackHysteresis`` for why). A box above the detector's
 threshold always wins, so the track only fills the detector's gaps and never hides a
 confident box elsewhere. After ``max_steps`` weak boxes in a row the track needs a
-confident box again, so it cannot follow a false alarm for long. A track threshold
-at or above the detector's takes no weak box (there is none between the two).
+confident box again, so it cannot follow a false alarm for long.
 
 Ask the detector for boxes down to ``request_threshold`` (the lower of the two) and
 give them, most confident first, to ``choose``.
@@ -36,8 +35,8 @@ class BoxTrack:
     @property
     def request_threshold(self) -> float:
         """The confidence down to which the detector should return boxes."""
-        low = self.hysteresis.threshold
-        return self.threshold if low is None else min(low, self.threshold)
+        fraction = self.hysteresis.threshold_fraction
+        return self.threshold if fraction is None else fraction * self.threshold
 
     def reset(self) -> None:
         self._last = None
@@ -47,21 +46,27 @@ class BoxTrack:
         """This frame's box of the drone (None: not seen); ``boxes`` most confident first."""
         chosen: DetectedBox | None = None
         if boxes and boxes[0].confidence >= self.threshold:
-            chosen = boxes[0]
-            self._weak_steps = 0
-        elif self._last is not None and self._weak_steps < self.hysteresis.max_steps:
+            chosen, self._weak_steps = boxes[0], 0
+        elif self._may_continue():
             chosen = next((b for b in boxes if self._continues(b)), None)
-            self._weak_steps += 1
-        self._last = chosen
-        if chosen is None:
+            self._weak_steps = self._weak_steps + 1 if chosen is not None else 0
+        else:
             self._weak_steps = 0
+        self._last = chosen
         return chosen
 
+    def _may_continue(self) -> bool:
+        return (
+            self.hysteresis.threshold_fraction is not None
+            and self._last is not None
+            and self._weak_steps < self.hysteresis.max_steps
+        )
+
     def _continues(self, box: DetectedBox) -> bool:
+        """At or above the weak threshold, its centre within the gate of the last box's."""
         last = self._last
         assert last is not None
-        low = self.hysteresis.threshold
-        if low is None or box.confidence < low:
+        if box.confidence < self.request_threshold:
             return False
         side = max(last.x_high - last.x_low, last.y_high - last.y_low)
         radius = max(self.hysteresis.gate * side, self.hysteresis.min_gate_px)

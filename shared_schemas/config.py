@@ -205,17 +205,18 @@ class TrackHysteresis(WireModel):
     pixel of aliasing) while it stays where it was, and a false alarm seldom appears
     right where the drone just was. So, as Canny's two thresholds do along an edge, a
     frame without a box above the detector's threshold may take a weaker box that
-    continues the track; a box above the threshold always wins, wherever it is.
-    ``detector_service.track.BoxTrack`` applies it (the sim's ``detector`` mode and the
-    MAVLink bridge's detector source).
+    continues the track; a box above the threshold always wins, wherever it is. The
+    lower threshold is a fraction of the detector's, so it suits any weights and any
+    threshold a link sets. ``detector_service.track.BoxTrack`` applies it (the sim's
+    ``detector`` mode and the MAVLink bridge's detector source).
     """
 
-    threshold: FiniteFloat | None = Field(
-        None,
+    threshold_fraction: FiniteFloat | None = Field(
+        0.5,
         gt=0.0,
         lt=1.0,
-        description="lowest confidence of a box that continues the track; null: off, "
-        "every frame on its own",
+        description="a box that continues the track is taken down to this fraction of "
+        "the detector's threshold; null: off, every frame on its own",
     )
     gate: FiniteFloat = Field(
         2.0,
@@ -250,13 +251,6 @@ class DetectorLink(WireModel):
         None, gt=0.0, lt=1.0, description="confidence threshold; null: the model's default"
     )
     track: TrackHysteresis = TrackHysteresis()
-
-    @model_validator(mode="after")
-    def _track_below_threshold(self) -> Self:
-        low = self.track.threshold
-        if low is not None and self.threshold is not None and low >= self.threshold:
-            raise ValueError("track.threshold: must lie below threshold")
-        return self
 
 
 class EnvConfig(WireModel):

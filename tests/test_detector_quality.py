@@ -50,7 +50,6 @@ keeps in view, and the share of them the detector's box matches, against the ora
 hull boxes (boxes ~5 px tall). Measured on seed 11: 148 and 77 % over plain scenery
 (77-87 % on seeds 11-13), 149 and 83 % over textured scenery (75-83 % on seeds 11-13;
 with the 30-epoch weights, at seed 12, the PID kept the drone in view in 95 frames)."""
-TRACK_THRESHOLD = 0.15
 WEAK_FRAMES_FLOOR = 1
 """Frames of that chase (seed 11, plain) boxed from the track under the shipped
 threshold: measured 2, so a track that never took a weak box fails."""
@@ -199,7 +198,7 @@ def test_the_track_takes_weak_boxes_on_the_drone_only(detector_url: str) -> None
             "scenario": "straight",
             "max_steps": 150,
             "observation_mode": "detector",
-            "detector": {"url": detector_url, "track": {"threshold": TRACK_THRESHOLD}},
+            "detector": {"url": detector_url},  # the track on, by default
         }
     )
     env = ChaseEnv(config)
@@ -211,7 +210,7 @@ def test_the_track_takes_weak_boxes_on_the_drone_only(detector_url: str) -> None
         state, _, terminated, truncated, info = env.step(pid.act(state[None])[0])
         confidence = info["detection_confidence"]
         if confidence is not None and confidence < threshold:
-            assert confidence >= TRACK_THRESHOLD
+            assert confidence >= TrackHysteresis().threshold_fraction * threshold
             drone = info["drone_box_px"]
             weak.append(drone)
             assert drone is not None  # a weak box where no drone is: the track went astray
@@ -235,9 +234,7 @@ def test_the_bridges_detector_source_boxes_the_sims_intruder(
         env_id = sim.create_env(config).env_id
         truth = sim.reset(env_id, seed=11).info.true_box
         assert truth is not None
-        source = DetectorBoxes(
-            SimFrames(sim_url, env_id), detector_url, track=TrackHysteresis(threshold=0.15)
-        )
+        source = DetectorBoxes(SimFrames(sim_url, env_id), detector_url, track=TrackHysteresis())
         try:
             reading = source.read()
         finally:

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from shared_schemas.config import EnvConfig, OracleNoise
+from shared_schemas.config import EnvConfig, OracleNoise, TrackHysteresis
 from trainer_client import checkpoint
 from trainer_client.evaluate import (
     EVAL_SEED,
@@ -123,15 +123,15 @@ def test_scenario_specs_expand_to_the_paper_evaluation(sim: str) -> None:
     assert textured[0].env.scenery == "textured"
 
 
-def test_the_track_threshold_reaches_the_envs_detector_link(sim: str, tmp_path: Path) -> None:
+def test_the_track_reaches_the_envs_detector_link(sim: str, tmp_path: Path) -> None:
     url = "http://127.0.0.1:8200"
     config = EvalConfig(sims=[sim], obs="detector", detector=url, scenarios=["straight"])
-    assert resolve_scenarios(config)[0].env.detector.track.threshold is None
-    tracked = config.model_copy(update={"track_threshold": 0.15})
-    link = resolve_scenarios(tracked)[0].env.detector
-    assert (link.url, link.track.threshold) == (url, 0.15)
-    done = _eval(sim, tmp_path / "a", "--policy", "pid", "--track-threshold", "1.5")
-    assert done.returncode == 2 and "track_threshold" in done.stdout
+    assert resolve_scenarios(config)[0].env.detector.track == TrackHysteresis()
+    off = config.model_copy(update={"track": TrackHysteresis(threshold_fraction=None)})
+    link = resolve_scenarios(off)[0].env.detector
+    assert (link.url, link.track.threshold_fraction) == (url, None)
+    done = _eval(sim, tmp_path / "a", "--policy", "pid", "--track-fraction", "1.5")
+    assert done.returncode == 2 and "threshold_fraction" in done.stdout
 
 
 def test_policy_files_are_checked(tmp_path: Path) -> None:

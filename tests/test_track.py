@@ -12,7 +12,8 @@ from shared_schemas.detector import DetectedBox, DetectorInfo
 from sim_server.observation import DetectorObserver
 
 THRESHOLD = 0.3
-LOW = 0.1
+FRACTION = 0.5
+LOW = FRACTION * THRESHOLD
 
 
 def box(x: float, y: float, side: float, confidence: float) -> DetectedBox:
@@ -28,25 +29,27 @@ def corners(b: DetectedBox) -> tuple[float, float, float, float]:
 
 
 def track(**hysteresis: float) -> BoxTrack:
-    return BoxTrack(TrackHysteresis(threshold=LOW, **hysteresis), THRESHOLD)
+    return BoxTrack(TrackHysteresis(threshold_fraction=FRACTION, **hysteresis), THRESHOLD)
 
 
 def test_off_takes_the_best_box_above_the_threshold_only() -> None:
-    off = BoxTrack(TrackHysteresis(), THRESHOLD)
+    off = BoxTrack(TrackHysteresis(threshold_fraction=None), THRESHOLD)
     assert off.request_threshold == THRESHOLD
     seen = box(50, 50, 8, 0.9)
     assert off.choose([seen]) == seen
     assert off.choose([box(50, 50, 8, 0.2)]) is None
+    assert off.choose([seen]) == seen
+    assert off.choose([box(50, 50, 8, 0.2)]) is None  # even right after a confident box
 
 
 def test_a_weak_box_where_the_drone_was_continues_the_track() -> None:
     t = track()
     assert t.request_threshold == LOW
     assert t.choose([box(50, 50, 8, 0.9)]) is not None
-    weak = box(58, 52, 8, 0.15)  # 8.2 px from the last centre, within 2 x 8 px
+    weak = box(58, 52, 8, 0.16)  # 8.2 px from the last centre, within 2 x 8 px
     assert t.choose([weak]) == weak
     # The gate follows the track: measured from the weak box's centre now.
-    weaker = box(70, 52, 8, 0.12)
+    weaker = box(70, 52, 8, 0.155)
     assert t.choose([weaker]) == weaker
 
 
@@ -55,7 +58,7 @@ def test_weak_boxes_away_from_the_track_or_under_its_threshold_are_not_taken() -
     t.choose([box(50, 50, 8, 0.9)])
     assert t.choose([box(67, 50, 8, 0.2)]) is None  # 17 px away: beyond 2 x 8 px
     t.choose([box(50, 50, 8, 0.9)])
-    assert t.choose([box(50, 50, 8, 0.09)]) is None  # right there, but under 0.1
+    assert t.choose([box(50, 50, 8, 0.149)]) is None  # right there, but under 0.15
 
 
 def test_a_confident_box_elsewhere_wins_over_a_weak_one_on_the_track() -> None:
@@ -70,7 +73,7 @@ def test_a_confident_box_elsewhere_wins_over_a_weak_one_on_the_track() -> None:
 def test_the_weakest_boxes_take_the_most_confident_in_the_gate() -> None:
     t = track()
     t.choose([box(50, 50, 8, 0.9)])
-    far, nearer, near = box(90, 90, 8, 0.28), box(54, 50, 8, 0.2), box(50, 51, 8, 0.15)
+    far, nearer, near = box(90, 90, 8, 0.28), box(54, 50, 8, 0.2), box(50, 51, 8, 0.16)
     assert t.choose([far, nearer, near]) == nearer
 
 
@@ -107,20 +110,22 @@ def test_reset_forgets_the_track() -> None:
     assert t.choose([box(50, 50, 8, 0.2)]) is None
 
 
-def test_a_track_threshold_above_the_detectors_takes_no_weak_box() -> None:
-    t = BoxTrack(TrackHysteresis(threshold=0.5), THRESHOLD)
-    assert t.request_threshold == THRESHOLD
-    t.choose([box(50, 50, 8, 0.9)])
-    assert t.choose([box(50, 50, 8, 0.29)]) is None
+def test_the_weak_threshold_is_a_fraction_of_the_detectors() -> None:
+    assert TrackHysteresis().threshold_fraction == 0.5  # on by default
+    strict = BoxTrack(TrackHysteresis(threshold_fraction=0.9), 0.5)
+    assert strict.request_threshold == 0.45
+    strict.choose([box(50, 50, 8, 0.9)])
+    assert strict.choose([box(50, 50, 8, 0.44)]) is None
+    strict.choose([box(50, 50, 8, 0.9)])
+    assert strict.choose([box(50, 50, 8, 0.46)]) is not None
 
 
-def test_the_link_refuses_a_track_threshold_not_below_its_own() -> None:
-    with pytest.raises(ValidationError, match=r"track\.threshold"):
-        DetectorLink.model_validate({"threshold": 0.3, "track": {"threshold": 0.3}})
-    with pytest.raises(ValidationError, match="gate"):
-        DetectorLink.model_validate({"track": {"threshold": 0.1, "gate": 0}})
-    link = DetectorLink.model_validate({"threshold": 0.3, "track": {"threshold": 0.15}})
-    assert link.track.threshold == 0.15
+def test_the_link_refuses_bad_hysteresis_naming_the_field() -> None:
+    for bad in ({"threshold_fraction": 1.0}, {"threshold_fraction": 0}, {"gate": 0}):
+        with pytest.raises(ValidationError, match=next(iter(bad))):
+            DetectorLink.model_validate({"track": bad})
+    off = DetectorLink.model_validate({"track": {"threshold_fraction": None}})
+    assert off.track.threshold_fraction is None
 
 
 class ScriptedDetector:
@@ -141,7 +146,9 @@ class ScriptedDetector:
 
 
 def test_the_sims_observer_asks_for_weak_boxes_and_forgets_them_between_episodes() -> None:
-    link = DetectorLink.model_validate({"threshold": THRESHOLD, "track": {"threshold": LOW}})
+    link = DetectorLink.model_validate(
+        {"threshold": THRESHOLD, "track": {"threshold_fraction": FRACTION}}
+    )
     seen, weak = box(50, 50, 8, 0.9), box(52, 50, 8, 0.2)
     client = ScriptedDetector([[seen], [weak], [seen], [weak]])
     observer = DetectorObserver(link, client)

@@ -73,12 +73,7 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
         help="detector service URL, as the sim servers reach it, for --obs detector; "
         "default: start one on loopback with the shipped weights",
     )
-    ev.add_argument(
-        "--track-threshold",
-        type=float,
-        help="for --obs detector: a box next to the last one is taken down to this "
-        "confidence (TrackHysteresis; default: the env config's, off)",
-    )
+    add_track_arguments(ev)
     ev.add_argument(
         "--scenario",
         default="all",
@@ -106,12 +101,7 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
     fly.add_argument("--env", help="env id of the sim's vehicle (default: its only one)")
     fly.add_argument("--camera", help="camera device for --detector (0, /dev/video2, rtsp://...)")
     fly.add_argument("--detector", help="detector service URL: boxes from frames")
-    fly.add_argument(
-        "--track-threshold",
-        type=float,
-        help="with --detector: a box next to the last one is taken down to this "
-        "confidence (hysteresis, see TrackHysteresis; default off)",
-    )
+    add_track_arguments(fly)
     fly.add_argument("--altitude", type=float, default=15.0, help="takeoff height, m")
     fly.add_argument("--rate", type=float, default=10.0, help="setpoints per second (10-20)")
     fly.add_argument("--duration", type=float, help="seconds of chase (default: until Ctrl-C)")
@@ -143,6 +133,29 @@ def sim_urls(spec: str | None) -> Iterator[list[str]]:
     print("no --sim given: starting a sim server on loopback")
     with LocalSimServer() as url:
         yield [url]
+
+
+def add_track_arguments(parser: argparse.ArgumentParser) -> None:
+    """The detector's hysteresis in time (``TrackHysteresis``), for eval and fly."""
+    parser.add_argument(
+        "--track-fraction",
+        type=float,
+        help="detector boxes: a box next to the last one is taken down to this fraction "
+        f"of the detector's threshold (default {TrackHysteresis().threshold_fraction})",
+    )
+    parser.add_argument(
+        "--no-track", action="store_true", help="detector boxes: every frame on its own"
+    )
+
+
+def track_hysteresis(args: argparse.Namespace) -> TrackHysteresis:
+    """``--track-fraction`` / ``--no-track`` as the config (a bad fraction raises
+    pydantic's ValidationError, naming the field)."""
+    if args.no_track:
+        return TrackHysteresis(threshold_fraction=None)
+    if args.track_fraction is None:
+        return TrackHysteresis()
+    return TrackHysteresis(threshold_fraction=args.track_fraction)
 
 
 @contextlib.contextmanager
@@ -240,8 +253,8 @@ def _eval(args: argparse.Namespace) -> int:
         "train_run": args.train_run,
         "frames": not args.no_frames,
     }
-    if args.track_threshold is not None:
-        fields["track_threshold"] = args.track_threshold
+    if args.no_track or args.track_fraction is not None:  # validated with the rest
+        fields["track"] = {"threshold_fraction": None if args.no_track else args.track_fraction}
     if args.seed is not None:
         fields["seed"] = args.seed
     with sim_urls(args.sim) as urls, detector_url(args.detector, args.obs) as detector:
@@ -307,7 +320,7 @@ def _fly(args: argparse.Namespace) -> int:
             duration_s=args.duration,
             land_wait_s=args.land_wait,
         )
-        track = TrackHysteresis(threshold=args.track_threshold)
+        track = track_hysteresis(args)
         controller, env = flight_controller(args.policy)
         source: BoxSource
         if args.sim:

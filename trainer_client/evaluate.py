@@ -30,6 +30,7 @@ from shared_schemas.config import (
     EnvConfig,
     ScenarioName,
     Scenery,
+    TrackHysteresis,
     Waypoint,
 )
 from shared_schemas.sim import StepResult
@@ -73,12 +74,8 @@ class EvalConfig(BaseModel):
         "plain", description="the world's look (EnvConfig.scenery); only rendered frames see it"
     )
     detector: str | None = Field(None, description="detector service URL (obs 'detector')")
-    track_threshold: float | None = Field(
-        None,
-        gt=0.0,
-        lt=1.0,
-        description="obs 'detector': the env's detector.track.threshold (TrackHysteresis); "
-        "null: the env config's own",
+    track: TrackHysteresis | None = Field(
+        None, description="obs 'detector': the envs' detector.track; null: the env's own"
     )
     scenarios: list[str] = ["all"]
     episodes: int = Field(5, ge=1, le=1000, description="episodes per named scenario")
@@ -106,9 +103,8 @@ def resolve_scenarios(config: EvalConfig) -> list[EvalScenario]:
         if config.detector is None:
             raise EvalError("observation mode 'detector' needs a detector service URL")
         base["detector"] = {**base["detector"], "url": config.detector}
-        if config.track_threshold is not None:
-            track = {**base["detector"]["track"], "threshold": config.track_threshold}
-            base["detector"]["track"] = track
+        if config.track is not None:
+            base["detector"]["track"] = config.track.model_dump()
         # The policy's own env config carries its training camera (640x480); its
         # observations are normalised boxes, so only the detector cares about pixels.
         base["camera"] = {**base["camera"], **DETECTOR_CAMERA}
