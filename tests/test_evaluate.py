@@ -34,8 +34,9 @@ from trainer_client.policy import SHIPPED_POLICY, PolicyError, load_policy
 SHIPPED_MIN_ACCURACY = 0.9
 DRONE_DETECTION_FLOOR = 0.8
 """Of a 60-step PID chase in detector mode at 320x240, the frames where the shipped
-detector's box matches the drone's own pixels: measured 91.7 % (against the hull box
-75 %), 11 m behind; the README's detector-mode table has 93-96 % on the scenarios flown
+detector's box matches the drone's own pixels: measured 91.5 % (against the hull box
+67.8 %), 11 m behind, with the detector's track on (its default; every frame on its own,
+91.7 and 75 %); the README's detector-mode table has 96-97 % on the scenarios flown
 9-16 m behind."""
 
 
