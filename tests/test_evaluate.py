@@ -36,8 +36,8 @@ DRONE_DETECTION_FLOOR = 0.8
 """Of a 60-step PID chase in detector mode at 320x240, the frames where the shipped
 detector's box matches the drone's own pixels: measured 91.5 % (against the hull box
 67.8 %), 11 m behind, with the detector's track on (its default; every frame on its own,
-91.7 and 75 %); the README's detector-mode table has 96-97 % on the scenarios flown
-9-16 m behind."""
+91.7 and 75 %); the README's detector-mode table has 95.7-97.4 % on the six scenarios
+flown 9-10 m behind."""
 
 
 @pytest.fixture(scope="module")
