@@ -10,17 +10,21 @@ threshold always wins, so the track only fills the detector's gaps and never hid
 confident box elsewhere. After ``max_steps`` weak boxes in a row the track needs a
 confident box again, so it cannot follow a false alarm for long.
 
-Ask the detector for boxes down to ``request_threshold`` (the lower of the two) and
-give them, most confident first, to ``choose``.
+Ask the detector for boxes down to ``request_threshold`` and give them, most confident
+first, to ``choose``; ``TrackedDetector`` does both over a detector client, for the
+sim's ``detector`` mode and the MAVLink bridge's detector source.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import Protocol
+
+import numpy as np
 
 from shared_schemas.config import TrackHysteresis
-from shared_schemas.detector import DetectedBox
+from shared_schemas.detector import DetectedBox, DetectorInfo
 
 
 class BoxTrack:
@@ -73,3 +77,45 @@ class BoxTrack:
         dx = (box.x_low + box.x_high - last.x_low - last.x_high) / 2.0
         dy = (box.y_low + box.y_high - last.y_low - last.y_high) / 2.0
         return math.hypot(dx, dy) <= radius
+
+
+class BoxDetector(Protocol):
+    """What a track needs of a detector client (``detector_service.client``): the
+    model's default threshold, and a frame's boxes down to a confidence, best first."""
+
+    url: str
+
+    def info(self) -> DetectorInfo: ...
+
+    def detect(self, image_rgb: np.ndarray, threshold: float | None) -> list[DetectedBox]: ...
+
+
+class TrackedDetector:
+    """A detector client's boxes of one camera through a ``BoxTrack``.
+
+    ``threshold`` None takes the model's own default, asked of the service
+    (``GET /v1/info``) with the first frame, so a service that is down fails on a frame,
+    as every other call does, not when the caller is built.
+    """
+
+    def __init__(
+        self, client: BoxDetector, hysteresis: TrackHysteresis, threshold: float | None = None
+    ) -> None:
+        self.client = client
+        self.hysteresis = hysteresis
+        self.threshold = threshold
+        self._track: BoxTrack | None = None
+
+    def box(self, image_rgb: np.ndarray) -> DetectedBox | None:
+        """The drone's box in this frame (None: not seen); raises what the client raises."""
+        if self._track is None:
+            threshold = self.threshold
+            if threshold is None:
+                threshold = self.client.info().model.default_threshold
+            self._track = BoxTrack(self.hysteresis, threshold)
+        return self._track.choose(self.client.detect(image_rgb, self._track.request_threshold))
+
+    def reset(self) -> None:
+        """A new episode, or a camera that looked away: no track to continue."""
+        if self._track is not None:
+            self._track.reset()

@@ -19,17 +19,14 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Protocol
+from typing import Protocol
 
 import numpy as np
 
+from detector_service.track import BoxDetector, TrackedDetector
 from shared_schemas.config import DetectorLink, OracleNoise
-from shared_schemas.detector import DetectedBox, DetectorInfo
 from sim_server.camera import PixelBox
 from sim_server.errors import DetectorRefused, DetectorUnavailable
-
-if TYPE_CHECKING:
-    from detector_service.track import BoxTrack
 
 
 @dataclass(frozen=True, slots=True)
@@ -104,20 +101,9 @@ class OracleObserver:
         return Observed((nx0, ny0, nx1, ny1))
 
 
-class BoxDetector(Protocol):
-    """What the detector observer needs of a client: the model's default threshold, and
-    a frame's boxes down to a confidence, most confident first."""
-
-    url: str
-
-    def info(self) -> DetectorInfo: ...
-
-    def detect(self, image_rgb: np.ndarray, threshold: float | None) -> list[DetectedBox]: ...
-
-
 class DetectorObserver:
     """The detector service's box of the drone in the rendered frame: its most
-    confident box, or, under ``link.track``, a weaker one continuing the last (``BoxTrack``)."""
+    confident box, or a weaker one continuing the last (``link.track``)."""
 
     needs_frame = True
 
@@ -128,11 +114,10 @@ class DetectorObserver:
 
             client = DetectorClient(link.url, timeout_s=link.timeout_s)
         self.client = client
-        self._track: BoxTrack | None = None
+        self.detector = TrackedDetector(client, link.track, link.threshold)
 
     def reset(self) -> None:
-        if self._track is not None:
-            self._track.reset()
+        self.detector.reset()
 
     def observe(
         self,
@@ -148,8 +133,7 @@ class DetectorObserver:
 
         start = time.perf_counter()
         try:
-            track = self._track or self._start_track()
-            best = track.choose(self.client.detect(frame, track.request_threshold))
+            best = self.detector.box(frame)
         except ClientUnavailable as exc:
             raise DetectorUnavailable(self.link.url, exc.reason) from exc
         except DetectorRequestError as exc:
@@ -159,16 +143,6 @@ class DetectorObserver:
             return Observed(None, None, latency)
         box = (best.x_low, best.y_low, best.x_high, best.y_high)
         return Observed(box, best.confidence, latency)
-
-    def _start_track(self) -> BoxTrack:
-        """The track, once the threshold is known: the link's, or the model's own default."""
-        from detector_service.track import BoxTrack
-
-        threshold = self.link.threshold
-        if threshold is None:
-            threshold = self.client.info().model.default_threshold
-        self._track = BoxTrack(self.link.track, threshold)
-        return self._track
 
 
 def make_observer(

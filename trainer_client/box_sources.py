@@ -17,17 +17,15 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Protocol
+from typing import Protocol
 
 import cv2
 import numpy as np
 
+from detector_service.track import TrackedDetector
 from shared_schemas.config import TrackHysteresis
 from shared_schemas.sim import ErrorBody, VehicleList, VehicleStatus
 from trainer_client.sim_client import SimClient, SimClientError, SimUnavailable
-
-if TYPE_CHECKING:
-    from detector_service.track import BoxTrack
 
 Box4 = tuple[float, float, float, float]
 
@@ -174,24 +172,16 @@ class DetectorBoxes:
         from detector_service.client import DetectorClient
 
         self.frames = frames
-        self.detector = DetectorClient(detector_url)
-        self.threshold = threshold
-        self.hysteresis = track or TrackHysteresis()
-        self._track: BoxTrack | None = None
+        self.client = DetectorClient(detector_url)
+        self.detector = TrackedDetector(self.client, track or TrackHysteresis(), threshold)
 
     def read(self) -> BoxReading:
         from detector_service.client import DetectorClientError
-        from detector_service.track import BoxTrack
 
         frame = self.frames.grab()
         seen_at = time.monotonic()
         try:
-            if self._track is None:
-                threshold = self.threshold
-                if threshold is None:
-                    threshold = self.detector.info().model.default_threshold
-                self._track = BoxTrack(self.hysteresis, threshold)
-            best = self._track.choose(self.detector.detect(frame, self._track.request_threshold))
+            best = self.detector.box(frame)
         except DetectorClientError as exc:
             raise BoxSourceError(str(exc)) from exc
         if best is None:
@@ -201,4 +191,4 @@ class DetectorBoxes:
 
     def close(self) -> None:
         self.frames.close()
-        self.detector.close()
+        self.client.close()
