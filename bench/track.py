@@ -165,7 +165,7 @@ def main() -> None:
             for scenario in args.scenarios.split(",")
             for seed in seeds
         ]
-        off = replay(chases, TrackHysteresis(threshold_fraction=None), threshold)
+        off = replay(chases, TrackHysteresis(enabled=False), threshold)
         settings = []
         for fraction, gate in itertools.product(FRACTIONS, GATES):
             hysteresis = TrackHysteresis(threshold_fraction=fraction, gate=gate)

@@ -39,8 +39,9 @@ class BoxTrack:
     @property
     def request_threshold(self) -> float:
         """The confidence down to which the detector should return boxes."""
-        fraction = self.hysteresis.threshold_fraction
-        return self.threshold if fraction is None else fraction * self.threshold
+        if not self.hysteresis.enabled:
+            return self.threshold
+        return self.hysteresis.threshold_fraction * self.threshold
 
     def reset(self) -> None:
         self._last = None
@@ -61,7 +62,7 @@ class BoxTrack:
 
     def _may_continue(self) -> bool:
         return (
-            self.hysteresis.threshold_fraction is not None
+            self.hysteresis.enabled
             and self._last is not None
             and self._weak_steps < self.hysteresis.max_steps
         )

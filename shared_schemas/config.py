@@ -208,15 +208,20 @@ class TrackHysteresis(WireModel):
     continues the track; a box above the threshold always wins, wherever it is. The
     lower threshold is a fraction of the detector's, so it suits any weights and any
     threshold a link sets. ``detector_service.track.BoxTrack`` applies it (the sim's
-    ``detector`` mode and the MAVLink bridge's detector source).
+    ``detector`` mode and the MAVLink bridge's detector source). Off is a flag, not a
+    null fraction: the clients leave nulls out of their bodies, so a null would arrive
+    as the default.
     """
 
-    threshold_fraction: FiniteFloat | None = Field(
+    enabled: bool = Field(
+        True, description="false: every frame on its own, the most confident box or none"
+    )
+    threshold_fraction: FiniteFloat = Field(
         0.5,
         gt=0.0,
         lt=1.0,
         description="a box that continues the track is taken down to this fraction of "
-        "the detector's threshold; null: off, every frame on its own",
+        "the detector's threshold",
     )
     gate: FiniteFloat = Field(
         2.0,

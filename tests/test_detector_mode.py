@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 from detector_service.local_server import LocalDetectorServer
-from shared_schemas.config import EnvConfig
+from shared_schemas.config import EnvConfig, TrackHysteresis
 from sim_server.env import ChaseEnv
 from sim_server.errors import DetectorUnavailable
 from trainer_client.local_server import LocalSimServer, free_port
@@ -118,3 +118,16 @@ def test_in_process_env_raises_the_typed_error() -> None:
         env.reset()
     assert env.needs_reset
     env.close()
+
+
+def test_the_track_settings_reach_the_servers_env(sim: LocalSimServer) -> None:
+    """The clients leave nulls out of their bodies: every setting of the track, off
+    included, must arrive as sent (an off that was a null fraction arrived as on)."""
+    url = f"http://127.0.0.1:{free_port()}"
+    track = {"enabled": False, "threshold_fraction": 0.3, "gate": 1.5, "max_steps": 4}
+    config = detector_config(url).model_copy(deep=True)
+    config.detector.track = TrackHysteresis.model_validate(track)
+    with SimClient(sim.url) as client:
+        created = client.create_env(config)
+        assert created.config.detector.track.model_dump(include=set(track)) == track
+        client.delete_env(created.env_id)

@@ -164,7 +164,7 @@ def test_detector_mode_sees_the_intruder_the_pid_chases(detector_url: str, scene
             "max_steps": 150,
             "observation_mode": "detector",
             # Every frame on its own: this is the card's figure of the detector alone.
-            "detector": {"url": detector_url, "track": {"threshold_fraction": None}},
+            "detector": {"url": detector_url, "track": {"enabled": False}},
             "scenery": scenery,
         }
     )

@@ -128,9 +128,9 @@ def test_the_track_reaches_the_envs_detector_link(sim: str, tmp_path: Path) -> N
     url = "http://127.0.0.1:8200"
     config = EvalConfig(sims=[sim], obs="detector", detector=url, scenarios=["straight"])
     assert resolve_scenarios(config)[0].env.detector.track == TrackHysteresis()
-    off = config.model_copy(update={"track": TrackHysteresis(threshold_fraction=None)})
+    off = config.model_copy(update={"track": TrackHysteresis(enabled=False)})
     link = resolve_scenarios(off)[0].env.detector
-    assert (link.url, link.track.threshold_fraction) == (url, None)
+    assert (link.url, link.track.enabled) == (url, False)
     done = _eval(sim, tmp_path / "a", "--policy", "pid", "--track-fraction", "1.5")
     assert done.returncode == 2 and "threshold_fraction" in done.stdout
 

@@ -33,7 +33,7 @@ def track(**hysteresis: float) -> BoxTrack:
 
 
 def test_off_takes_the_best_box_above_the_threshold_only() -> None:
-    off = BoxTrack(TrackHysteresis(threshold_fraction=None), THRESHOLD)
+    off = BoxTrack(TrackHysteresis(enabled=False), THRESHOLD)
     assert off.request_threshold == THRESHOLD
     seen = box(50, 50, 8, 0.9)
     assert off.choose([seen]) == seen
@@ -124,8 +124,10 @@ def test_the_link_refuses_bad_hysteresis_naming_the_field() -> None:
     for bad in ({"threshold_fraction": 1.0}, {"threshold_fraction": 0}, {"gate": 0}):
         with pytest.raises(ValidationError, match=next(iter(bad))):
             DetectorLink.model_validate({"track": bad})
-    off = DetectorLink.model_validate({"track": {"threshold_fraction": None}})
-    assert off.track.threshold_fraction is None
+    off = DetectorLink.model_validate({"track": {"enabled": False}})
+    assert not off.track.enabled
+    with pytest.raises(ValidationError, match="threshold_fraction"):
+        DetectorLink.model_validate({"track": {"threshold_fraction": None}})
 
 
 class ScriptedDetector:

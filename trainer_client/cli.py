@@ -148,14 +148,12 @@ def add_track_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def track_hysteresis(args: argparse.Namespace) -> TrackHysteresis:
-    """``--track-fraction`` / ``--no-track`` as the config (a bad fraction raises
-    pydantic's ValidationError, naming the field)."""
-    if args.no_track:
-        return TrackHysteresis(threshold_fraction=None)
-    if args.track_fraction is None:
-        return TrackHysteresis()
-    return TrackHysteresis(threshold_fraction=args.track_fraction)
+def track_fields(args: argparse.Namespace) -> dict[str, bool | float]:
+    """``--track-fraction`` / ``--no-track`` as ``TrackHysteresis`` fields."""
+    fields: dict[str, bool | float] = {"enabled": not args.no_track}
+    if args.track_fraction is not None:
+        fields["threshold_fraction"] = args.track_fraction
+    return fields
 
 
 @contextlib.contextmanager
@@ -254,7 +252,7 @@ def _eval(args: argparse.Namespace) -> int:
         "frames": not args.no_frames,
     }
     if args.no_track or args.track_fraction is not None:  # validated with the rest
-        fields["track"] = {"threshold_fraction": None if args.no_track else args.track_fraction}
+        fields["track"] = track_fields(args)
     if args.seed is not None:
         fields["seed"] = args.seed
     with sim_urls(args.sim) as urls, detector_url(args.detector, args.obs) as detector:
@@ -320,7 +318,7 @@ def _fly(args: argparse.Namespace) -> int:
             duration_s=args.duration,
             land_wait_s=args.land_wait,
         )
-        track = track_hysteresis(args)
+        track = TrackHysteresis.model_validate(track_fields(args))
         controller, env = flight_controller(args.policy)
         source: BoxSource
         if args.sim:
