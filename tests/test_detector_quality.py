@@ -12,6 +12,7 @@ import json
 import shlex
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -153,35 +154,48 @@ def detector_url(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
         yield url
 
 
-@pytest.mark.parametrize("scenery", ["plain", "textured"])
-def test_detector_mode_sees_the_intruder_the_pid_chases(detector_url: str, scenery: str) -> None:
-    """Render → HTTP → shipped weights → box, for a whole short chase."""
-    config = EnvConfig.model_validate(
+def chase_config(detector_url: str, scenery: str = "plain", track: bool = True) -> EnvConfig:
+    """The 150-step chase of these tests: 320x240, seed 11, a straight intruder."""
+    return EnvConfig.model_validate(
         {
             "camera": {"width": 320, "height": 240},
             "seed": 11,
             "scenario": "straight",
             "max_steps": 150,
             "observation_mode": "detector",
-            # Every frame on its own: this is the card's figure of the detector alone.
-            "detector": {"url": detector_url, "track": {"enabled": False}},
+            "detector": {"url": detector_url, "track": {"enabled": track}},
             "scenery": scenery,
         }
     )
+
+
+def chase_infos(config: EnvConfig) -> Iterator[dict[str, Any]]:
+    """Each step's info of a PID chase steered by what the env observes."""
     env = ChaseEnv(config)
     pid = PIDController()
-    state, info = env.reset()
+    state, _ = env.reset()
     pid.reset(0)
+    try:
+        for _ in range(config.max_steps):
+            state, _, terminated, truncated, info = env.step(pid.act(state[None])[0])
+            yield info
+            if terminated or truncated:
+                break
+    finally:
+        env.close()
+
+
+@pytest.mark.parametrize("scenery", ["plain", "textured"])
+def test_detector_mode_sees_the_intruder_the_pid_chases(detector_url: str, scenery: str) -> None:
+    """Render → HTTP → shipped weights → box, for a whole short chase."""
+    # Every frame on its own: this is the card's figure of the detector alone.
+    config = chase_config(detector_url, scenery, track=False)
     true_boxes, seen_boxes = [], []
-    for _ in range(config.max_steps):
-        state, _, terminated, truncated, info = env.step(pid.act(state[None])[0])
+    for info in chase_infos(config):
         if info["true_box_px"] is not None:
             true_boxes.append(info["true_box_px"])
             seen = info["observed_box_px"]
             seen_boxes.append(seen if seen is not None else (0.0, 0.0, 0.0, 0.0))
-        if terminated or truncated:
-            break
-    env.close()
     in_view, matched = CHASE_FLOORS[scenery]
     assert len(true_boxes) >= in_view  # the PID, steered by the detector, kept it in view
     ious = box_iou(np.array(seen_boxes), np.array(true_boxes))
@@ -192,35 +206,17 @@ def test_the_track_takes_weak_boxes_on_the_drone_only(detector_url: str) -> None
     """``TrackHysteresis`` in a real chase with the shipped weights: the frames whose
     drone scored under the threshold, boxed from the track, are all on the drone."""
     threshold = load_weights(DEFAULT_WEIGHTS).config.threshold
-    config = EnvConfig.model_validate(
-        {
-            "camera": {"width": 320, "height": 240},
-            "seed": 11,
-            "scenario": "straight",
-            "max_steps": 150,
-            "observation_mode": "detector",
-            "detector": {"url": detector_url},  # the track on, by default
-        }
-    )
-    env = ChaseEnv(config)
-    pid = PIDController()
-    state, info = env.reset()
-    pid.reset(0)
-    weak: list[tuple[float, float, float, float] | None] = []
-    for _ in range(config.max_steps):
-        state, _, terminated, truncated, info = env.step(pid.act(state[None])[0])
+    weak = 0
+    for info in chase_infos(chase_config(detector_url)):  # the track on, as by default
         confidence = info["detection_confidence"]
         if confidence is not None and confidence < threshold:
             assert confidence >= TrackHysteresis().threshold_fraction * threshold
             drone = info["drone_box_px"]
-            weak.append(drone)
             assert drone is not None  # a weak box where no drone is: the track went astray
             iou = box_iou(np.array([info["observed_box_px"]]), np.array([drone]))[0]
             assert iou > 0.0
-        if terminated or truncated:
-            break
-    env.close()
-    assert len(weak) >= WEAK_FRAMES_FLOOR
+            weak += 1
+    assert weak >= WEAK_FRAMES_FLOOR
 
 
 def test_the_bridges_detector_source_boxes_the_sims_intruder(
