@@ -15,8 +15,8 @@ JSON object with, per scenery:
 
     python bench/track.py [--seeds 101,102,103] [--steps 300] [--scenery plain,textured]
 
-On the dev machine the defaults take about 3 min over plain scenery and 5 over
-textured. The seeds are not the evaluation's (``trainer_client.evaluate``).
+On the dev machine the defaults took 4.4 min over plain scenery and 7.5 over textured
+(beside an evaluation). The seeds are not the evaluation's (``trainer_client.evaluate``).
 """
 
 from __future__ import annotations
