@@ -38,7 +38,6 @@ from detector_service.settings import DEFAULT_WEIGHTS
 from detector_service.track import BoxTrack
 from shared_schemas.config import EnvConfig, TrackHysteresis
 from shared_schemas.detector import DetectedBox
-from sim_server.camera import pixel_box
 from sim_server.env import ChaseEnv
 from trainer_client.pid import PIDController
 
@@ -88,8 +87,11 @@ def record(detector: Detector, scenario: str, seed: int, steps: int, scenery: st
         if terminated or truncated:
             break
         hull = env.true_box_px
-        drone = pixel_box(env.segmentation(), env.intruder.body) if hull is not None else None
-        found = detector.detect(env.frame(), CANDIDATE_FLOOR)
+        pose = env.camera.pose(env.chaser.read())
+        # One render for the frame and the drone's own box, as the env's detector mode.
+        frame, drawn = env.camera.render_with_box(env.world.client, pose, env.intruder.body)
+        drone = drawn if hull is not None else None
+        found = detector.detect(frame, CANDIDATE_FLOOR)
         candidates = [
             DetectedBox(
                 x_low=d.x_low,

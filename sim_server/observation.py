@@ -113,7 +113,6 @@ class DetectorObserver:
             from detector_service.client import DetectorClient
 
             client = DetectorClient(link.url, timeout_s=link.timeout_s)
-        self.client = client
         self.detector = TrackedDetector(client, link.track, link.threshold)
 
     def reset(self) -> None:
