@@ -21,6 +21,15 @@ Scenery = Literal["plain", "textured"]
 """How the world looks to the camera: flat colours, or procedural textures on them."""
 
 
+HTTP_URL_PATTERN = r"^https?://[!-.0-~]+(/[!-~]*)?$"
+"""An http(s) base URL: a host of printable ASCII without ``/``, then an optional path.
+
+Spelled as ASCII ranges, not ``\\s`` or ``.``, because the OpenAPI document's regex
+dialect (ECMA-262) and pydantic's (Rust) disagree on what those match: U+0085 is
+whitespace to one and not the other, so a URL the document allowed was refused.
+"""
+
+
 class WireModel(BaseModel):
     """Base of every model on the wire: unknown fields are errors, not silently dropped."""
 
@@ -248,7 +257,7 @@ class DetectorLink(WireModel):
     url: str = Field(
         "http://127.0.0.1:8200",
         max_length=2048,
-        pattern=r"^https?://[^\s/]+(/.*)?$",
+        pattern=HTTP_URL_PATTERN,
         description="the detector service's base URL",
     )
     timeout_s: FiniteFloat = Field(5.0, gt=0.0, le=60.0, description="per request")

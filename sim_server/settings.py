@@ -12,7 +12,7 @@ from typing import Literal
 from pydantic import ConfigDict, Field, SecretStr
 
 from shared_schemas.auth import TOKEN_ENV
-from shared_schemas.config import EnvConfig
+from shared_schemas.config import HTTP_URL_PATTERN, EnvConfig
 from shared_schemas.env_settings import EnvSettings
 
 DEFAULT_PORT = 8100
@@ -61,7 +61,7 @@ class SimServerSettings(EnvSettings):
     detector_url: str | None = Field(
         None,
         max_length=2048,
-        pattern=r"^https?://[^\s/]+(/.*)?$",
+        pattern=HTTP_URL_PATTERN,
         description="detector service for envs in 'detector' mode whose config names none",
     )
     graceful_timeout_s: int = Field(

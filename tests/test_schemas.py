@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import re
+
 import pytest
 from pydantic import ValidationError
 
-from shared_schemas.config import EnvConfig, ScenarioName
+from shared_schemas.config import DetectorLink, EnvConfig, ScenarioName
 from shared_schemas.openapi import SIM_ROUTES, build_openapi
 from shared_schemas.sim import StepRequest
 
@@ -77,3 +79,37 @@ def test_openapi_document_references_only_defined_schemas() -> None:
     refs = {part.split("'")[0] for part in text.split("#/components/schemas/")[1:]}
     assert refs <= defined
     assert {"EnvConfig", "StepResult", "ErrorBody", "BatchStepRequest"} <= defined
+
+
+URLS = [
+    "http://127.0.0.1:8200",
+    "https://detector.lan:8443/api/",
+    "http://[::1]:8200",
+    "http://h/path?q=1&r=%20",
+    "http://",
+    "ftp://host",
+    "http://a b",
+    "http://a/b c",
+    "http://a\tb",
+    "http://\x85",
+    "http://\xa0",
+    "http://a/\u2028",
+    "http://a/\r",
+    "http://é.lan",
+]
+
+
+@pytest.mark.parametrize("url", URLS, ids=[ascii(u) for u in URLS])
+def test_the_document_and_the_model_agree_on_a_detector_url(url: str) -> None:
+    """The OpenAPI document's pattern, read by Python's ``re`` (as the schema property
+    tests' strategies read it), and the model (pydantic's Rust regex) give one verdict:
+    they once disagreed on U+0085, which a property test found on CI."""
+    schema = build_openapi("t", "0", SIM_ROUTES)["components"]["schemas"]["DetectorLink"]
+    documented = re.search(schema["properties"]["url"]["pattern"], url) is not None
+    try:
+        DetectorLink(url=url)
+        accepted = True
+    except ValidationError:
+        accepted = False
+    assert documented == accepted
+    assert accepted == (url in URLS[:4])
