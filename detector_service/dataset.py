@@ -155,6 +155,24 @@ class DatasetConfig(BaseModel):
         description="intruder spawn distance (the env spawns at 8-18 m and chases at ~10 m)",
     )
     altitude_m: Range = Field((6.0, 40.0), description="chaser spawn altitude")
+    elevation_deg: Range = Field(
+        (-5.0, 5.0),
+        description="the intruder's spawn angle above the chaser's horizontal (the env's "
+        "default): near the horizon, against the sky or the far ground",
+    )
+    below_prob: float = Field(
+        0.0,
+        ge=0.0,
+        le=1.0,
+        description="share of episodes that spawn the intruder at `below_elevation_deg` "
+        "instead, seen against the near ground as a chaser above it sees it; drawn from "
+        "each episode's own seed, so the rest of the data does not depend on it",
+    )
+    below_elevation_deg: Range = Field(
+        (-25.0, -5.0),
+        description="spawn angles of those episodes: sinusoidal and random chases hold "
+        "the intruder 10 deg or more under the chaser in a third to a half of their frames",
+    )
     buildings: tuple[int, int] = Field((0, 12), description="random box buildings (inclusive)")
     texture_prob: float = Field(
         0.5,
@@ -194,6 +212,8 @@ class DatasetConfig(BaseModel):
             "steps_between",
             "distance_m",
             "altitude_m",
+            "elevation_deg",
+            "below_elevation_deg",
             "buildings",
             "night_gain",
             "gain",
@@ -491,6 +511,11 @@ SUPERSAMPLE_STREAM = 2
 not from the split's stream: at a share of 0 the frames are those of one sample a pixel."""
 
 
+BELOW_STREAM = 3
+"""Whether an episode spawns the intruder below the chaser draws from ``[episode_seed,
+BELOW_STREAM]``: at a share of 0 the frames are those rendered before the option."""
+
+
 def _new_episode(
     env: ChaseEnv, rng: np.random.Generator, cfg: DatasetConfig, bank: TextureBank | None
 ) -> dict[str, Any]:
@@ -500,15 +525,20 @@ def _new_episode(
     distance = _uniform(rng, cfg.distance_m)
     altitude = _uniform(rng, cfg.altitude_m)
     buildings = _integer(rng, cfg.buildings)
+    bearing = _uniform(rng, (0.0, 30.0))
+    seed = int(rng.integers(2**31))
+    below = bool(np.random.default_rng([seed, BELOW_STREAM]).random() < cfg.below_prob)
+    low, high = cfg.below_elevation_deg if below else cfg.elevation_deg
     spawn = SpawnConfig(
         min_distance_m=distance,
         max_distance_m=distance,
         min_altitude_m=altitude,
         max_altitude_m=altitude,
-        max_bearing_deg=_uniform(rng, (0.0, 30.0)),
+        max_bearing_deg=bearing,
+        min_elevation_deg=low,
+        max_elevation_deg=high,
     )
     env.config = env.config.model_copy(update={"spawn": spawn, "buildings": buildings})
-    seed = int(rng.integers(2**31))
     env.reset(seed=seed)
     c = env.world.client
     ground = [_uniform(rng, r) for r in ((0.2, 0.6), (0.25, 0.6), (0.15, 0.5))]
@@ -532,6 +562,7 @@ def _new_episode(
         "buildings": buildings,
         "ground_rgb": [int(v * 255) for v in ground],
         "textured": bool(textures),
+        **({"below": below} if cfg.below_prob > 0 else {}),
         **textures,
         **({"supersample": _episode_supersample(seed, cfg)} if cfg.supersample > 1 else {}),
     }
@@ -850,6 +881,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--negative-fraction", type=float, default=0.1)
     parser.add_argument(
+        "--below-prob",
+        type=float,
+        default=0.0,
+        help="share of episodes with the intruder spawned 5-25 deg under the chaser, "
+        "against the near ground (default 0)",
+    )
+    parser.add_argument(
         "--texture-prob",
         type=float,
         default=DatasetConfig.model_fields["texture_prob"].default,
@@ -893,6 +931,7 @@ def _config_of(args: argparse.Namespace) -> DatasetConfig:
         seed=args.seed,
         resolutions=[_resolution(r) for r in args.resolutions.split(",") if r],
         negative_fraction=args.negative_fraction,
+        below_prob=args.below_prob,
         texture_prob=args.texture_prob,
         label=args.label,
         blur_label=args.blur_label,

@@ -54,9 +54,12 @@ CONDITIONS = (
     ("textured", "textured", "plain"),
     ("blur", "blurred", "sharp"),
     ("jpeg_quality", "jpeg", "raw"),
+    ("below", "below", "level"),
 )
 """``by_condition``'s pairs of buckets: the meta field that sorts a frame, and the
-bucket's name when it is set and when not."""
+bucket's name when it is set and when not (``below``: an episode that spawned the
+intruder under the chaser, ``DatasetConfig.below_prob``; data without the field is
+all ``level``)."""
 IMPAIRMENTS = ("fog", "night", "blur", "jpeg_quality")
 UNIMPAIRED = "unimpaired"
 """``by_condition``'s bucket of frames with none of ``IMPAIRMENTS``: clear daylight, a
@@ -217,8 +220,9 @@ def evaluate(
       ``by_contrast`` (``box_contrast`` of the first true box: under 3, 3-10, 10+ sd),
       ``by_distance`` (0-10, 10-20, 20+ m) and ``by_condition`` (fog / clear,
       night / day, textured / plain ground and walls, motion-blurred / sharp, JPEG /
-      raw, and ``unimpaired``: none of fog, night, blur, JPEG) and ``by_resolution`` (WxH),
-      each with the same keys;
+      raw, below / level (the intruder spawned under the chaser or near the
+      horizon), and ``unimpaired``: none of fog, night, blur, JPEG) and
+      ``by_resolution`` (WxH), each with the same keys;
       ``negative_false_alarm_rate`` is the share of empty frames with any box;
     * ``misses``: the visible frames counted by ``miss_kind``, ``found`` among them
       (so ``found`` over ``visible_frames`` is the detection rate), in every breakdown;

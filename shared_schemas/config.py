@@ -164,13 +164,27 @@ class SpawnConfig(WireModel):
     max_bearing_deg: FiniteFloat = Field(
         15.0, ge=0.0, le=35.0, description="largest angle off the camera axis at spawn"
     )
+    min_elevation_deg: FiniteFloat = Field(
+        -5.0,
+        ge=-60.0,
+        le=60.0,
+        description="lowest angle of the intruder above the chaser's horizontal at spawn "
+        "(negative: below it, seen against the ground); kept within the camera's "
+        "vertical FOV less 5 deg and above the intruder's lowest altitude",
+    )
+    max_elevation_deg: FiniteFloat = Field(
+        5.0, ge=-60.0, le=60.0, description="highest such angle at spawn"
+    )
 
     @model_validator(mode="after")
     def _ranges_ordered(self) -> Self:
-        if self.min_distance_m > self.max_distance_m:
-            raise ValueError("min_distance_m must not exceed max_distance_m")
-        if self.min_altitude_m > self.max_altitude_m:
-            raise ValueError("min_altitude_m must not exceed max_altitude_m")
+        for low, high in (
+            ("min_distance_m", "max_distance_m"),
+            ("min_altitude_m", "max_altitude_m"),
+            ("min_elevation_deg", "max_elevation_deg"),
+        ):
+            if getattr(self, low) > getattr(self, high):
+                raise ValueError(f"{low} must not exceed {high}")
         return self
 
 

@@ -63,6 +63,9 @@ SIGHT_HEIGHT_M = 0.035
 """Height of the motor points the occlusion rays aim at, body frame."""
 NOISE_STREAM = 0x6E6F6973
 """Seed-sequence key of the observation-noise generator, apart from the episode's own."""
+SPAWN_FLOOR_M = 2.0
+"""The intruder's lowest altitude at spawn: a spawn elevation under the chaser goes no
+deeper than this."""
 
 
 def observation_bounds(history: int) -> tuple[np.ndarray, np.ndarray]:
@@ -214,8 +217,7 @@ class ChaseEnv(gym.Env[np.ndarray, np.ndarray]):
         yaw = float(rng.uniform(-math.pi, math.pi))
         distance = float(rng.uniform(s.min_distance_m, s.max_distance_m))
         bearing = yaw + math.radians(float(rng.uniform(-s.max_bearing_deg, s.max_bearing_deg)))
-        max_elev = min(5.0, self.camera.vfov_deg / 2.0 - 5.0)
-        elevation = math.radians(float(rng.uniform(-max_elev, max_elev)))
+        elevation = math.radians(float(rng.uniform(*self._elevation_range(altitude, distance))))
         origin = (
             distance * math.cos(elevation) * math.cos(bearing),
             distance * math.cos(elevation) * math.sin(bearing),
@@ -224,6 +226,17 @@ class ChaseEnv(gym.Env[np.ndarray, np.ndarray]):
         heading = yaw + math.radians(float(rng.uniform(-30.0, 30.0)))
         path = build_path(scenario, self.config, origin, heading, rng, waypoints, speed)
         return (0.0, 0.0, altitude), yaw, path
+
+    def _elevation_range(self, altitude: float, distance: float) -> tuple[float, float]:
+        """The spawn's elevation range in degrees, clipped to where the intruder can be
+        seen (5 deg inside the vertical FOV) and above the ground (``SPAWN_FLOOR_M``)."""
+        s = self.config.spawn
+        edge = self.camera.vfov_deg / 2.0 - 5.0
+        drop = (SPAWN_FLOOR_M - altitude) / distance
+        floor = math.degrees(math.asin(max(-1.0, min(1.0, drop))))
+        low = min(max(s.min_elevation_deg, -edge, floor), edge)
+        high = min(max(s.max_elevation_deg, low), edge)
+        return low, high
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None

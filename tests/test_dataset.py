@@ -612,3 +612,30 @@ def test_a_share_of_supersampled_episodes_keeps_the_episodes(tmp_path: Path) -> 
     for r in half:  # one sample a pixel: whole-pixel labels
         if r["supersample"] == 1 and r["box_px"] is not None:
             assert r["box_px"] == [float(round(v)) for v in r["box_px"]]
+
+
+def test_episodes_below_the_chaser_show_the_drone_low_in_the_frame(tmp_path: Path) -> None:
+    """``below_prob`` spawns the intruder 5-25 deg under the chaser, where sinusoidal and
+    random chases hold it: seen against the near ground, below the image's middle."""
+    base = small_config(tmp_path).model_copy(
+        update={"train": 24, "val": 0, "test": 0, "calib": 0, "negative_fraction": 0.0}
+    )
+    centres = {}
+    for prob in (0.0, 1.0):
+        out = tmp_path / f"below{prob}"
+        generate(base.model_copy(update={"out": out, "below_prob": prob}))
+        rs = records(out, "train")
+        assert [r.get("below", False) for r in rs] == [bool(prob)] * 24
+        centres[prob] = np.mean([(r["box_px"][1] + r["box_px"][3]) / 2 / r["height"] for r in rs])
+    assert centres[0.0] == pytest.approx(0.55, abs=0.1)
+    assert centres[1.0] > centres[0.0] + 0.06  # 0.09 measured
+
+
+def test_no_episode_below_the_chaser_keeps_the_frames_of_before(tmp_path: Path) -> None:
+    """At ``below_prob`` 0 (the default) the records carry no ``below`` field, so the
+    meta digest above still holds; at a half both kinds of episode come."""
+    out = tmp_path / "half"
+    generate(small_config(out).model_copy(update={"below_prob": 0.5}))
+    assert {r["below"] for r in all_records(out)} == {True, False}
+    with pytest.raises(ValidationError, match="below_elevation_deg"):
+        DatasetConfig(below_elevation_deg=(-5.0, -25.0))

@@ -285,6 +285,8 @@ def test_tiny_training_and_evaluation(tiny_dataset: Path, tmp_path: Path) -> Non
         "sharp",
         "jpeg",
         "raw",
+        "below",
+        "level",
         "unimpaired",
     }
     meta = read_meta(tiny_dataset, "test")
@@ -292,8 +294,9 @@ def test_tiny_training_and_evaluation(tiny_dataset: Path, tmp_path: Path) -> Non
         "textured": ("textured", "plain"),
         "blur": ("blurred", "sharp"),
         "jpeg_quality": ("jpeg", "raw"),
+        "below": ("below", "level"),
     }.items():
-        count = sum(bool(r[flag]) for r in meta)
+        count = sum(bool(r.get(flag)) for r in meta)
         assert report["by_condition"][yes]["frames"] == count, flag
         assert report["by_condition"][no]["frames"] == 4 - count, flag
     unimpaired = [

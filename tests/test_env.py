@@ -9,10 +9,11 @@ import gymnasium as gym
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
+from pydantic import ValidationError
 
 from shared_schemas.config import TRAINING_SCENARIOS, EnvConfig, ScenarioName
 from sim_server import ENV_ID
-from sim_server.env import ChaseEnv, PathMemory
+from sim_server.env import SPAWN_FLOOR_M, ChaseEnv, PathMemory
 from sim_server.errors import EpisodeOver
 
 SMALL_CAMERA = {"width": 160, "height": 120}
@@ -78,6 +79,64 @@ def test_every_scenario_spawns_the_intruder_in_view(scenario: ScenarioName) -> N
         for _ in range(5):
             env.step([0.0, 0.0, 0.0, 0.0])
     env.close()
+
+
+def spawn_elevations(env: ChaseEnv, seeds: range) -> list[float]:
+    """The intruder's angle above the chaser's horizontal at each seed's spawn, degrees."""
+    angles = []
+    for seed in seeds:
+        env.reset(seed=seed)
+        (cx, cy, cz), (ix, iy, iz) = env.chaser.read().position, env.path.origin
+        angles.append(math.degrees(math.atan2(iz - cz, math.hypot(ix - cx, iy - cy))))
+    return angles
+
+
+def test_the_intruder_spawns_at_the_elevations_asked_for() -> None:
+    env = make(spawn={"min_elevation_deg": -25.0, "max_elevation_deg": -15.0})
+    below = spawn_elevations(env, range(6))
+    env.close()
+    assert all(-25.0 - 1e-6 <= e <= -15.0 + 1e-6 for e in below), below
+    env = make()
+    level = spawn_elevations(env, range(6))
+    env.close()
+    assert all(abs(e) <= 5.0 + 1e-6 for e in level), level
+
+
+def test_a_spawn_elevation_out_of_view_is_clipped_into_it() -> None:
+    # 80 deg across at 4:3 sees 32 deg either side of the axis; the spawn keeps 5 inside.
+    env = make(
+        spawn={
+            "min_elevation_deg": -60.0,
+            "max_elevation_deg": -50.0,
+            "min_altitude_m": 50.0,
+            "max_altitude_m": 50.0,
+        }
+    )
+    edge = env.camera.vfov_deg / 2.0 - 5.0
+    angles = spawn_elevations(env, range(3))
+    assert all(e == pytest.approx(-edge, abs=1e-6) for e in angles), angles
+    assert env.reset(seed=0)[1]["visible"]
+    env.close()
+
+
+def test_a_spawn_under_the_chaser_stays_above_the_ground() -> None:
+    env = make(
+        spawn={
+            "min_elevation_deg": -30.0,
+            "max_elevation_deg": -30.0,
+            "min_altitude_m": 4.0,
+            "max_altitude_m": 4.0,
+        }
+    )
+    for seed in range(3):
+        env.reset(seed=seed)
+        assert env.path.origin[2] >= SPAWN_FLOOR_M - 1e-6
+    env.close()
+
+
+def test_spawn_elevations_out_of_order_are_refused_by_name() -> None:
+    with pytest.raises(ValidationError, match="min_elevation_deg"):
+        EnvConfig.model_validate({"spawn": {"min_elevation_deg": 5.0, "max_elevation_deg": -5.0}})
 
 
 def test_any_draws_several_behaviours() -> None:
