@@ -170,7 +170,7 @@ class SpawnConfig(WireModel):
         le=60.0,
         description="lowest angle of the intruder above the chaser's horizontal at spawn "
         "(negative: below it, seen against the ground); kept within the camera's "
-        "vertical FOV less 5 deg and above the intruder's lowest altitude",
+        "vertical FOV less 5 deg, and the intruder 2 m or more above the ground",
     )
     max_elevation_deg: FiniteFloat = Field(
         5.0, ge=-60.0, le=60.0, description="highest such angle at spawn"
