@@ -44,7 +44,7 @@ SHIPPED_CARD = DEFAULT_WEIGHTS.with_suffix(".json")
 LATENCY_SIZES: tuple[tuple[int, int], ...] = ((160, 120), (320, 240), (640, 480))
 THRESHOLDS = tuple(round(0.005 * i, 3) for i in range(10, 101))
 """0.05, 0.055, ..., 0.5. Around the chosen threshold the detection rate moves about 0.7
-points per 0.01 (the shipped weights on the test split: 80.4 % at 0.3, 78.6 % at 0.325),
+points per 0.01 (the 30-epoch weights on their test split: 80.4 % at 0.3, 78.6 % at 0.325),
 so a coarse grid gives away drones to stay under the false-alarm limit; and on 4 000
 calibration frames the false-alarm rate is known to about 0.35 points (the binomial
 standard error at 5 %), which moves the threshold by about 0.006: a finer step would

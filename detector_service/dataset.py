@@ -94,6 +94,12 @@ class DatasetConfigError(ValueError):
     """A partial generation (``only``) whose config differs from the existing dataset's."""
 
 
+def _env_spawn_elevation() -> tuple[float, float]:
+    """The env's own spawn elevations, so the data's level episodes stay the env's."""
+    spawn = SpawnConfig()
+    return (spawn.min_elevation_deg, spawn.max_elevation_deg)
+
+
 class DatasetConfig(BaseModel):
     """What to generate and how widely to randomise it."""
 
@@ -156,9 +162,9 @@ class DatasetConfig(BaseModel):
     )
     altitude_m: Range = Field((6.0, 40.0), description="chaser spawn altitude")
     elevation_deg: Range = Field(
-        (-5.0, 5.0),
+        default_factory=_env_spawn_elevation,
         description="the intruder's spawn angle above the chaser's horizontal (the env's "
-        "default): near the horizon, against the sky or the far ground",
+        "default, `SpawnConfig`'s): near the horizon, against the sky or the far ground",
     )
     below_prob: float = Field(
         0.0,
