@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import shlex
 from collections.abc import Iterator
 from pathlib import Path
@@ -37,19 +38,20 @@ FRESH_SEED = 90_210
 FRESH_FRAMES = 400
 CARD_MARGIN = 0.10
 """How far below the card's test-split figure fresh frames may fall. The 400 frames
-come from 116 episodes, three or four frames each, and frames of one episode are
+come from a hundred-odd episodes, three or four frames each, and frames of one episode are
 alike, so their rate's standard error is nearer 3 points than the 2 of independent
-frames. This draw is a hard one (53 % textured frames against the split's 48 %): it
-reads 6.6, 7.2 and 7.8 points under the card for the last three weights shipped."""
+frames. It read 6.6, 7.2 and 7.8 points under the card for the three weights shipped
+before the present ones, and 4.5 for these (drawn with their card's config, which
+puts the intruder below the chaser in three episodes of ten)."""
 DETECTION_RATE_FLOOR = 0.7
 """Of the held-out frames (3-30 m, boxes 2-10 px tall, labelled with the drone's own
-pixels, textured ground in half of them): the card says 81.4 % and these frames 73.6 %,
+pixels, textured ground in half of them): the card says 80.1 % and these frames 75.6 %,
 below the issue's 99.5 % target, which these weights miss; the README says why."""
 CHASE_FLOORS = {"plain": (140, 0.7), "textured": (120, 0.65)}
 """Frames of a real 150-step chase at 320x240 that the PID, steered by the detector,
 keeps in view, and the share of them the detector's box matches, against the oracle's
-hull boxes (boxes ~5 px tall). Measured on seed 11: 148 and 77 % over plain scenery
-(77-87 % on seeds 11-13), 149 and 83 % over textured scenery (75-83 % on seeds 11-13;
+hull boxes (boxes ~5 px tall). Measured on seed 11: 149 and 80 % over plain scenery
+(80-85 % on seeds 11-13), 147 and 80 % over textured scenery (75-88 % on seeds 11-13;
 with the 30-epoch weights, at seed 12, the PID kept the drone in view in 95 frames)."""
 WEAK_FRAMES_FLOOR = 1
 """Frames of that chase (seed 11, plain) boxed from the track under the shipped
@@ -142,7 +144,13 @@ def test_detection_rate_on_fresh_frames(fresh_frames: Path, card: dict) -> None:
     assert report["visible_frames"] >= 0.8 * FRESH_FRAMES
     assert report["detection_rate"] >= DETECTION_RATE_FLOOR, report
     assert report["detection_rate"] >= card["test"]["detection_rate"] - CARD_MARGIN, report
-    assert report["negative_false_alarm_rate"] <= 0.1, report
+    # The card's false-alarm rate on its calibration frames, plus three binomial standard
+    # errors of a rate over this draw's few empty frames (44 for the shipped weights, which
+    # box 4 of them: a rate of 5 % gives 2.2 +- 1.4 such frames).
+    expected, empty = card["threshold_rule"]["false_alarm_rate"], report["negative_frames"]
+    assert empty >= 20, report
+    limit = expected + 3.0 * math.sqrt(expected * (1.0 - expected) / empty)
+    assert report["negative_false_alarm_rate"] <= limit, (limit, report)
 
 
 def test_measured_oracle_noise_is_the_cards(card: dict) -> None:
