@@ -76,8 +76,9 @@ policy: venv
 # Generate the detector's data (textured ground and façades in half the episodes, the
 # intruder 5-25 degrees under the chaser in 3 of 10), train
 # the shipped detector weights and write their model card with the measured oracle noise
-# (about 36 + 6 + 41 + 3 min on 2 cores: the frames, the calibration frames, training with
-# its frames decoded first, card; training takes 9 GB of memory for the decoded frames).
+# (on 2 cores about 40-60 min for the frames and the calibration frames, 32-50 for the
+# training with its frames decoded first, 3-5 for the card, by the machine's state;
+# training takes 9 GB of memory for the decoded frames).
 DETECTOR_DATA_CMD := chaser detector dataset --out data/detector --train 15000 --val 2400 --test 2000 --calib 4000 --seed 0 --below-prob 0.3
 DETECTOR_TRAIN_CMD := chaser detector train --data data/detector --out detector_service/weights/detector.pt --epochs 60 --batch 32 --lr 3e-3 --seed 0 --threads 2 --workers 0 --cache-frames --precision bf16 --max-minutes 55 --eval-split val --regress-area neighbourhood --min-radius 1 --iou-weight 1 --negative-weight 10
 detector: venv

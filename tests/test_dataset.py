@@ -27,6 +27,7 @@ from detector_service.dataset import (
     swept_box,
     yolo_line,
 )
+from shared_schemas.config import SpawnConfig
 
 COUNTS = {"train": 14, "val": 4, "test": 4, "calib": 5}
 
@@ -639,3 +640,10 @@ def test_no_episode_below_the_chaser_keeps_the_frames_of_before(tmp_path: Path) 
     assert {r["below"] for r in all_records(out)} == {True, False}
     with pytest.raises(ValidationError, match="below_elevation_deg"):
         DatasetConfig(below_elevation_deg=(-5.0, -25.0))
+
+
+def test_level_episodes_spawn_where_the_env_spawns() -> None:
+    """The data's level episodes take the env's own spawn elevations, so a change to the
+    env's default reaches the data instead of leaving a second copy behind."""
+    spawn = SpawnConfig()
+    assert DatasetConfig().elevation_deg == (spawn.min_elevation_deg, spawn.max_elevation_deg)
