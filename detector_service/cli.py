@@ -31,6 +31,17 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
     add_evaluate_arguments(evaluate)
     evaluate.set_defaults(func=_evaluate)
 
+    ceiling = sub.add_parser(
+        "ceiling",
+        help="render a split again with and without the drone: how strong a trace each "
+        "drone leaves over the sensor noise, the rate no detector can pass, and the "
+        "weights' rate by trace, as JSON",
+    )
+    from detector_service.ceiling import add_arguments as add_ceiling_arguments
+
+    add_ceiling_arguments(ceiling)
+    ceiling.set_defaults(func=_ceiling)
+
     from detector_service.settings import DEFAULT_PORT, DetectorServerSettings
 
     defaults = DetectorServerSettings()
@@ -87,6 +98,12 @@ def _train(args: argparse.Namespace) -> int:
 
 def _evaluate(args: argparse.Namespace) -> int:
     from detector_service.evaluation import run
+
+    return run(args)
+
+
+def _ceiling(args: argparse.Namespace) -> int:
+    from detector_service.ceiling import run
 
     return run(args)
 

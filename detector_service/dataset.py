@@ -51,7 +51,7 @@ import shutil
 import sys
 import tempfile
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, Literal
 
@@ -345,7 +345,7 @@ def _integer(rng: np.random.Generator, r: Sequence[int]) -> int:
     return int(rng.integers(r[0], r[1] + 1))
 
 
-def _render(
+def render_scene(
     env: ChaseEnv, rng: np.random.Generator, supersample: int = 1
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, PixelBox | None, dict[str, Any]]:
     """RGB, metric depth and sky mask at ``supersample`` times the camera's size, and the
@@ -435,7 +435,7 @@ def _motion_kernel(length_px: float, angle_deg: float) -> np.ndarray:
     return kernel / kernel.sum()
 
 
-def _postprocess(
+def camera_effects(
     rgb: np.ndarray,
     metres: np.ndarray,
     sky: np.ndarray,
@@ -579,7 +579,7 @@ def _episode_supersample(episode_seed: int, cfg: DatasetConfig) -> int:
     return cfg.supersample if drawn < cfg.supersample_prob else 1
 
 
-def _hide_intruder(env: ChaseEnv) -> None:
+def hide_intruder(env: ChaseEnv) -> None:
     """Park the intruder under the ground, out of every view; the episode is spent after."""
     pos = env.chaser.read().position
     p.resetBasePositionAndOrientation(
@@ -606,6 +606,13 @@ def _attitude_deg(env: ChaseEnv) -> tuple[float, float]:
     return round(roll, 2), round(pitch, 2)
 
 
+FrameObserver = Callable[[ChaseEnv, Mapping[str, Any], int, dict[str, Any]], None]
+"""Called after each frame with a drone is written: the env as it rendered the frame, the
+split stream's state just before the render, the supersampling factor and the frame's
+record. ``detector_service.ceiling`` renders the frame's twin without the drone from them;
+an observer must leave the env as it found it, so the split comes out the same."""
+
+
 def _generate_split(
     split: str,
     count: int,
@@ -613,6 +620,7 @@ def _generate_split(
     envs: dict[tuple[int, int], ChaseEnv],
     cfg: DatasetConfig,
     bank: TextureBank | None,
+    observe: FrameObserver | None = None,
 ) -> dict[str, int]:
     # Written beside the old split and swapped in when whole: a split written again
     # keeps no frame of a larger old count, and an interrupted run leaves the old one.
@@ -654,27 +662,30 @@ def _generate_split(
                 hull = env.true_box_px
                 distance = float(info["distance_m"])
                 hidden = False
+                before_render: Mapping[str, Any] | None = None
                 if want_negative:
                     reason = "occluded" if info["occluded"] else "out_of_view"
                     if hull is not None:
-                        _hide_intruder(env)
+                        hide_intruder(env)
                         reason, hidden = "removed", True
-                    rgb, metres, sky, pixels, light = _render(env, rng, factor)
+                    rgb, metres, sky, pixels, light = render_scene(env, rng, factor)
                     if pixels is not None:
                         # The ray test said hidden, yet some pixels show: hide it wholly.
-                        _hide_intruder(env)
+                        hide_intruder(env)
                         reason, hidden = "removed", True
-                        rgb, metres, sky, pixels, light = _render(env, rng, factor)
+                        rgb, metres, sky, pixels, light = render_scene(env, rng, factor)
                     box = hull = None
                 else:
                     if hull is None:
                         continue
-                    rgb, metres, sky, pixels, light = _render(env, rng, factor)
+                    if observe is not None:
+                        before_render = rng.bit_generator.state
+                    rgb, metres, sky, pixels, light = render_scene(env, rng, factor)
                     box = pixels if cfg.label == "pixels" else hull
                     if box is None or min(box[2] - box[0], box[3] - box[1]) < cfg.min_box_px:
                         continue
                     reason = None
-                image, conditions = _postprocess(rgb, metres, sky, rng, cfg, factor)
+                image, conditions = camera_effects(rgb, metres, sky, rng, cfg, factor)
                 name = f"{written:06d}"
                 cv2.imwrite(str(images / f"{name}.png"), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
                 w, h = res
@@ -708,6 +719,8 @@ def _generate_split(
                     **conditions,
                 }
                 meta_file.write(json.dumps(record, sort_keys=True) + "\n")
+                if observe is not None and before_render is not None and box is not None:
+                    observe(env, before_render, factor, record)
                 written += 1
                 negatives += box is None
                 pending = None
@@ -736,7 +749,11 @@ def _remove(paths: Sequence[Path]) -> None:
             path.unlink()
 
 
-def generate(config: DatasetConfig, only: Sequence[str] | None = None) -> dict[str, Any]:
+def generate(
+    config: DatasetConfig,
+    only: Sequence[str] | None = None,
+    observe: FrameObserver | None = None,
+) -> dict[str, Any]:
     """Write the dataset of ``config``; returns counts per split and the time taken.
 
     ``only`` names the splits to (re)write into an existing dataset, for instance a
@@ -745,6 +762,7 @@ def generate(config: DatasetConfig, only: Sequence[str] | None = None) -> dict[s
     rest of the config must therefore be the existing dataset's (``DatasetConfigError``
     otherwise). The other splits' counts are the dataset's own, whatever ``config``
     says, and ``dataset.json`` gets each split's new count as it is swapped in.
+    ``observe`` is called after every frame with a drone (``FrameObserver``).
     """
     names = list(dict.fromkeys(SPLITS if only is None else only))
     unknown = sorted(set(names) - set(SPLITS))
@@ -776,7 +794,7 @@ def generate(config: DatasetConfig, only: Sequence[str] | None = None) -> dict[s
         for split in names:
             rng = np.random.default_rng([config.seed, SPLIT_STREAMS[split]])
             count = config.counts()[split]
-            splits[split] = _generate_split(split, count, rng, envs, config, bank)
+            splits[split] = _generate_split(split, count, rng, envs, config, bank, observe)
             if recorded is not None:
                 recorded = recorded.model_copy(update={split: count})
                 digests = _write_config(recorded)

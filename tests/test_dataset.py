@@ -397,7 +397,7 @@ def test_an_interrupted_split_leaves_the_old_one(
     generate(config)
     files = sorted(f for f in out.rglob("*") if f.is_file())
     before = {f: f.read_bytes() for f in files}
-    real, calls = dataset_module._postprocess, []
+    real, calls = dataset_module.camera_effects, []
 
     def failing(*args: Any, **kwargs: Any) -> Any:
         calls.append(1)
@@ -405,10 +405,10 @@ def test_an_interrupted_split_leaves_the_old_one(
             raise KeyboardInterrupt  # the run stopped halfway
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(dataset_module, "_postprocess", failing)
+    monkeypatch.setattr(dataset_module, "camera_effects", failing)
     with pytest.raises(KeyboardInterrupt):
         generate(config.model_copy(update={"calib": 5}), only=["calib"])
-    monkeypatch.setattr(dataset_module, "_postprocess", real)
+    monkeypatch.setattr(dataset_module, "camera_effects", real)
     assert (out / "images" / "calib.partial").is_dir()  # what it had written, set aside
     assert {f: f.read_bytes() for f in files} == before  # the old split and config whole
     generate(config.model_copy(update={"calib": 5}), only=["calib"])
@@ -426,7 +426,7 @@ def test_the_recorded_config_says_what_is_on_disk_after_an_interruption(
     out = tmp_path / "ds"
     config = small_config(out).model_copy(update={"train": 0, "val": 2, "test": 0, "calib": 2})
     generate(config)
-    real, calls = dataset_module._postprocess, []
+    real, calls = dataset_module.camera_effects, []
 
     def failing(*args: Any, **kwargs: Any) -> Any:
         calls.append(1)
@@ -434,7 +434,7 @@ def test_the_recorded_config_says_what_is_on_disk_after_an_interruption(
             raise KeyboardInterrupt
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(dataset_module, "_postprocess", failing)
+    monkeypatch.setattr(dataset_module, "camera_effects", failing)
     with pytest.raises(KeyboardInterrupt):
         generate(config.model_copy(update={"val": 4, "calib": 3}), only=["val", "calib"])
     recorded = DatasetConfig.model_validate_json((out / CONFIG_FILE).read_text())
@@ -565,7 +565,7 @@ def test_supersampled_frames_are_the_mean_of_the_finer_render(tmp_path: Path) ->
     fine[:6] = 0  # the top rows are sky: the sky's gradient replaces them
     sky = np.zeros((24, 32), dtype=bool)
     sky[:6] = True
-    out, _ = dataset_module._postprocess(
+    out, _ = dataset_module.camera_effects(
         fine, np.ones((24, 32)), sky, np.random.default_rng(1), config, supersample=2
     )
     assert out.shape == (12, 16, 3)
