@@ -1,5 +1,5 @@
 """How much light the drone adds to a frame, against the sensor's noise: a ceiling on
-any detector's rate on a split, and the shipped one's rate by that measure.
+any detector's rate on a split, and a detector's rate by that measure.
 
 The dataset renders every frame, then adds the sensor's noise (Gaussian, ``noise_sigma``
 grey levels, independent per pixel and channel) and rounds to whole grey levels. So the
@@ -17,10 +17,12 @@ which at a false-alarm rate ``alpha`` finds the drone with probability
 ``Phi(d' - Phi^-1(1 - alpha))``. No detector knows as much, none needs fewer false
 alarms than the card's rule allows (a box on 5 % of the empty frames), and "found" asks
 more than "seen" (a box at IoU 0.5): the mean of that probability over a split's drones
-is a ceiling on its detection rate. JPEG (30 % of the frames) removes light, so it is
-left out, which only raises the ceiling. ``search`` scores the same observer looking for
-the drone in every cell of the detector's stride-4 grid at once, a nearer figure of what
-finding a drone anywhere in the frame costs, not a bound.
+is a ceiling on its detection rate, for a detector that holds its false-alarm rate on
+every kind of empty scene alike (what the card's rule over mixed scenes stands for).
+JPEG (30 % of the frames) removes light, so it is left out, which only raises the
+ceiling. ``search`` scores the same observer looking for the drone in every cell of the
+detector's stride-4 grid at once: a nearer figure of what finding a drone anywhere in
+the frame costs, not a bound.
 
 ``chaser detector ceiling --data D [--split test] [--weights W]`` prints the ceiling, the
 quantiles of d' and the weights' detection rate by d' bucket as JSON; the frames are
@@ -43,6 +45,7 @@ from typing import Any
 import numpy as np
 import pybullet as p
 
+from detector_service.card import MAX_FALSE_ALARM
 from detector_service.data import YoloDataset
 from detector_service.dataset import (
     CONFIG_FILE,
@@ -54,17 +57,15 @@ from detector_service.dataset import (
     render_scene,
 )
 from detector_service.evaluation import miss_kind
-from detector_service.model import Detector, DetectorError, load_weights
+from detector_service.model import Detector, DetectorConfig, DetectorError, load_weights
 from detector_service.settings import DEFAULT_WEIGHTS
 from sim_server.env import ChaseEnv
 
 ROUNDING_VARIANCE = 1.0 / 12.0
 """The variance, in grey levels squared, of rounding a uniformly spread value to a whole
 level: the noise floor of a frame drawn with no sensor noise."""
-KNOWN_FALSE_ALARM = 0.05
-"""The card's rule: a box on at most 5 % of the frames without a drone."""
-SEARCH_STRIDE = 4
-"""``search``'s grid: the detector's output cells (``DetectorConfig.stride``)."""
+SEARCH_STRIDE = DetectorConfig().stride
+"""``search``'s grid: the detector's output cells."""
 DPRIME_BUCKETS: tuple[tuple[str, float, float], ...] = (
     ("<16", 0.0, 16.0),
     ("16-32", 16.0, 32.0),
@@ -73,11 +74,9 @@ DPRIME_BUCKETS: tuple[tuple[str, float, float], ...] = (
     ("128-256", 128.0, 256.0),
     ("256+", 256.0, math.inf),
 )
-"""From 8 the ideal observer finds the drone even searching every cell of a 640x480
-frame; the buckets above it sort the drones by how strong a trace they leave, which is
-what the detector's rate follows."""
-
-
+"""From 8 the ideal observer finds 99.9 % of the drones even searching every cell of a
+640x480 frame; the buckets above it sort the drones by how strong a trace they leave,
+which is what the detector's rate follows."""
 SCENERY = ("textured", "plain")
 """``report``'s split of each bucket: the episode's ground and façades textured or not."""
 
@@ -87,7 +86,7 @@ class CeilingError(Exception):
 
 
 @dataclass(frozen=True, slots=True)
-class FrameSignal:
+class DroneTrace:
     """The drone's trace in one frame of a split."""
 
     image: str
@@ -103,11 +102,11 @@ class FrameSignal:
     def dprime(self) -> float:
         return math.sqrt(self.energy) / self.noise_sigma
 
-    def known(self, false_alarm: float = KNOWN_FALSE_ALARM) -> float:
+    def known(self, false_alarm: float = MAX_FALSE_ALARM) -> float:
         """The ideal observer's chance of finding the drone where it is."""
         return detection_probability(self.dprime, 1, false_alarm)
 
-    def search(self, false_alarm: float = KNOWN_FALSE_ALARM) -> float:
+    def search(self, false_alarm: float = MAX_FALSE_ALARM) -> float:
         """The same observer's chance when it looks in every cell of the frame at once."""
         cells = math.ceil(self.width / SEARCH_STRIDE) * math.ceil(self.height / SEARCH_STRIDE)
         return detection_probability(self.dprime, cells, false_alarm)
@@ -129,7 +128,7 @@ class _TwinRenderer:
     def __init__(self, config: DatasetConfig) -> None:
         # No noise and no JPEG, yet the same draws: both ranges still draw their numbers.
         self.noise_free = config.model_copy(update={"noise_sigma": (0.0, 0.0), "jpeg_prob": 0.0})
-        self.frames: list[FrameSignal] = []
+        self.frames: list[DroneTrace] = []
 
     def __call__(
         self, env: ChaseEnv, state: Mapping[str, Any], factor: int, record: dict[str, Any]
@@ -147,7 +146,7 @@ class _TwinRenderer:
         trace = with_drone.astype(np.float64) - without.astype(np.float64)
         sigma = math.sqrt(float(record["noise_sigma"]) ** 2 + ROUNDING_VARIANCE)
         self.frames.append(
-            FrameSignal(
+            DroneTrace(
                 image=str(record["image"]),
                 width=int(record["width"]),
                 height=int(record["height"]),
@@ -164,7 +163,7 @@ class _TwinRenderer:
         return image
 
 
-def measure(data: Path | str, split: str = "test") -> list[FrameSignal]:
+def measure(data: Path | str, split: str = "test") -> list[DroneTrace]:
     """Every drone's trace in ``split`` of the dataset in ``data``, rendered again from
     the dataset's own config (a few minutes per thousand frames)."""
     root = Path(data)
@@ -181,8 +180,8 @@ def measure(data: Path | str, split: str = "test") -> list[FrameSignal]:
         again = config.model_copy(update={"out": Path(scratch), **counts})
         twins = _TwinRenderer(again)
         generate(again, observe=twins)
-        for frame in twins.frames:
-            ours, theirs = Path(scratch) / frame.image, root / frame.image
+        for ours in sorted((Path(scratch) / "images" / split).iterdir()):
+            theirs = root / "images" / split / ours.name
             if not theirs.is_file() or ours.read_bytes() != theirs.read_bytes():
                 raise CeilingError(
                     f"{theirs}: rendered again, the frame differs from the file (another "
@@ -204,7 +203,7 @@ class _Tally:
     known: float = 0.0
     search: float = 0.0
 
-    def add(self, frame: FrameSignal, found: bool) -> None:
+    def add(self, frame: DroneTrace, found: bool) -> None:
         self.drones += 1
         self.found += found
         self.known += frame.known()
@@ -221,7 +220,7 @@ class _Tally:
 
 
 def report(
-    frames: Sequence[FrameSignal],
+    frames: Sequence[DroneTrace],
     data: Path | str,
     split: str,
     weights: Path | str,
@@ -251,7 +250,7 @@ def report(
     return {
         "split": split,
         "drones": totals["drones"],
-        "false_alarm": KNOWN_FALSE_ALARM,
+        "false_alarm": MAX_FALSE_ALARM,
         "ceiling_known": totals["ceiling_known"],
         "ceiling_search": totals["ceiling_search"],
         "dprime_quantiles": {
