@@ -61,6 +61,15 @@ def test_every_drone_is_measured_and_the_split_renders_again_unchanged(textured:
         assert f.noise_sigma == pytest.approx(math.hypot(noise[f.image], math.sqrt(1 / 12)))
 
 
+def test_supersampled_frames_render_again_unchanged(tmp_path: Path) -> None:
+    # Rendered at twice the size and averaged down: the twins are drawn at that size too.
+    out = tmp_path / "data"
+    generate(tiny_config(out, texture_prob=0.0, supersample=2, supersample_prob=1.0))
+    assert {r["supersample"] for r in positives(out)} == {2}
+    frames = measure(out)
+    assert len(frames) == len(positives(out)) and all(f.dprime > 0.0 for f in frames)
+
+
 def test_a_frame_that_is_not_what_the_seed_renders_is_refused(tmp_path: Path) -> None:
     out = tmp_path / "data"
     generate(tiny_config(out, texture_prob=0.0))
