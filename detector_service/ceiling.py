@@ -197,7 +197,9 @@ def _bucket_of(dprime: float) -> str:
 
 
 @dataclass(slots=True)
-class _Tally:
+class _TraceTally:
+    """Drones, those found, and the ideal observer's expected finds, for one bucket."""
+
     drones: int = 0
     found: int = 0
     known: float = 0.0
@@ -233,9 +235,9 @@ def report(
     detector = Detector(load_weights(weights))
     cutoff = detector.config.threshold if threshold is None else threshold
     index = {str(record["image"]): i for i, record in enumerate(dataset.records)}
-    overall = _Tally()
-    buckets = {name: _Tally() for name, _, _ in DPRIME_BUCKETS}
-    scenery = {(name, kind): _Tally() for name, _, _ in DPRIME_BUCKETS for kind in SCENERY}
+    overall = _TraceTally()
+    buckets = {name: _TraceTally() for name, _, _ in DPRIME_BUCKETS}
+    scenery = {(name, kind): _TraceTally() for name, _, _ in DPRIME_BUCKETS for kind in SCENERY}
     for frame in frames:
         i = index[frame.image]
         candidates = detector.detect(dataset.image(i), 0.0)

@@ -34,7 +34,7 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
     ceiling = sub.add_parser(
         "ceiling",
         help="render a split again with and without the drone: how strong a trace each "
-        "drone leaves over the sensor noise, the rate no detector can pass, and the "
+        "drone leaves over the sensor noise, the ceiling that sets on any detector, and the "
         "weights' rate by trace, as JSON",
     )
     from detector_service.ceiling import add_arguments as add_ceiling_arguments
