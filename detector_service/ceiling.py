@@ -56,7 +56,7 @@ from detector_service.dataset import (
     hide_intruder,
     render_scene,
 )
-from detector_service.evaluation import miss_kind
+from detector_service.evaluation import bucket_of, miss_kind
 from detector_service.model import Detector, DetectorConfig, DetectorError, load_weights
 from detector_service.settings import DEFAULT_WEIGHTS
 from sim_server.env import ChaseEnv
@@ -173,10 +173,11 @@ def measure(data: Path | str, split: str = "test") -> list[DroneTrace]:
     if not config_path.is_file():
         raise CeilingError(f"{config_path}: missing; the split cannot be rendered again")
     config = DatasetConfig.model_validate_json(config_path.read_text())
-    if config.counts()[split] == 0:
+    count = config.counts()[split]
+    if count == 0:
         raise CeilingError(f"{root}: the dataset has no {split} split")
     with tempfile.TemporaryDirectory(prefix="chaser-ceiling-") as scratch:
-        counts = {name: config.counts()[name] if name == split else 0 for name in SPLITS}
+        counts = {name: count if name == split else 0 for name in SPLITS}
         again = config.model_copy(update={"out": Path(scratch), **counts})
         twins = _TwinRenderer(again)
         generate(again, observe=twins)
@@ -190,10 +191,6 @@ def measure(data: Path | str, split: str = "test") -> list[DroneTrace]:
     if not twins.frames:
         raise CeilingError(f"{root}: the {split} split has no frame with a drone")
     return twins.frames
-
-
-def _bucket_of(dprime: float) -> str:
-    return next(name for name, low, high in DPRIME_BUCKETS if low <= dprime < high)
 
 
 @dataclass(slots=True)
@@ -243,7 +240,8 @@ def report(
         candidates = detector.detect(dataset.image(i), 0.0)
         dets = [d for d in candidates if d.confidence >= cutoff]
         found = miss_kind(dataset.boxes(i), dets, candidates) == "found"
-        bucket = _bucket_of(frame.dprime)
+        bucket = bucket_of(frame.dprime, DPRIME_BUCKETS)
+        assert bucket is not None  # the buckets cover 0..inf
         kind = SCENERY[0] if dataset.records[i].get("textured") else SCENERY[1]
         for tally in (overall, buckets[bucket], scenery[bucket, kind]):
             tally.add(frame, found)

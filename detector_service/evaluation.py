@@ -190,7 +190,8 @@ class _Tally:
         }
 
 
-def _bucket(value: float | None, buckets: tuple[tuple[str, float, float], ...]) -> str | None:
+def bucket_of(value: float | None, buckets: tuple[tuple[str, float, float], ...]) -> str | None:
+    """The name of the ``(name, low, high)`` bucket holding ``value`` (low <= value < high)."""
     if value is None:
         return None
     for name, lo, hi in buckets:
@@ -255,15 +256,15 @@ def evaluate(
         candidates = detector.detect(image, 0.0)
         dets = [d for d in candidates if d.confidence >= cutoff]
         overall.add(truths, dets, candidates)
-        bucket = _bucket(record.get("distance_m"), DISTANCE_BUCKETS) if truths else None
+        bucket = bucket_of(record.get("distance_m"), DISTANCE_BUCKETS) if truths else None
         if bucket is not None:
             by_distance[bucket].add(truths, dets, candidates)
         if truths:
             longest = max(max(t[2] - t[0], t[3] - t[1]) for t in truths)
-            size_bucket = _bucket(longest, SIZE_BUCKETS)
+            size_bucket = bucket_of(longest, SIZE_BUCKETS)
             assert size_bucket is not None  # the buckets cover 0..inf
             by_box_size[size_bucket].add(truths, dets, candidates)
-            contrast_bucket = _bucket(box_contrast(image, truths[0]), CONTRAST_BUCKETS)
+            contrast_bucket = bucket_of(box_contrast(image, truths[0]), CONTRAST_BUCKETS)
             assert contrast_bucket is not None
             by_contrast[contrast_bucket].add(truths, dets, candidates)
         for field, yes, no in CONDITIONS:
