@@ -65,8 +65,12 @@ class DetectorConfig(BaseModel):
         description="widths at strides 2, 4, 8 and 16: thin where the maps are large "
         "(that is where the time goes), wide where they are small",
     )
-    head_channels: int = Field(32, ge=8, description="width of the stride-4 head")
-    stride: Literal[4] = Field(4, description="output stride (fixed by the architecture)")
+    head_channels: int = Field(32, ge=8, description="width of the head")
+    stride: Literal[2, 4] = Field(
+        4,
+        description="output stride: 4, or 2 with the stride-2 features merged in too, so "
+        "a box of a few pixels is placed from maps of twice the resolution",
+    )
     train_size: tuple[int, int] = Field(
         (320, 240), description="(width, height) the model is trained and benchmarked at"
     )
@@ -106,13 +110,14 @@ class Features:
     """What one forward pass leaves for the edge head, besides the outputs."""
 
     outputs: torch.Tensor
-    """``(N, 5, ceil(H/4), ceil(W/4))``: heatmap logit, log size, offset."""
+    """``(N, 5, ceil(H/s), ceil(W/s))`` at the output stride s: heatmap logit, log
+    size, offset."""
     pixels: torch.Tensor
     """The normalised input (-1..1)."""
     stride2: torch.Tensor
     """The stride-2 features."""
     stride4: torch.Tensor
-    """The head's stride-4 features."""
+    """The head's features (at the output stride, 4 unless the config says 2)."""
 
 
 def _conv(c_in: int, c_out: int, stride: int = 1) -> nn.Sequential:
@@ -147,7 +152,7 @@ class EdgeHead(nn.Module):
 
 
 class CenterNet(nn.Module):
-    """Backbone (strides 2-16), a top-down merge to stride 4 and the 5-channel head."""
+    """Backbone (strides 2-16), a top-down merge to the output stride and the 5-channel head."""
 
     def __init__(self, config: DetectorConfig | None = None) -> None:
         super().__init__()
@@ -161,6 +166,7 @@ class CenterNet(nn.Module):
         self.lat16 = nn.Conv2d(c16, h, 1)
         self.lat8 = nn.Conv2d(c8, h, 1)
         self.lat4 = nn.Conv2d(c4, h, 1)
+        self.lat2 = nn.Conv2d(c2, h, 1) if self.config.stride == 2 else None
         self.neck = _conv(h, h)
         self.heat = nn.Conv2d(h, 1, 1)
         self.regress = nn.Conv2d(h, 4, 1)
@@ -175,7 +181,7 @@ class CenterNet(nn.Module):
             regress_bias[2:] = 0.5  # the cell centre
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
-        """``(N, 3, H, W)`` RGB in 0..255 (any dtype) → ``(N, 5, ceil(H/4), ceil(W/4))``."""
+        """``(N, 3, H, W)`` RGB in 0..255 (any dtype) → ``(N, 5, ceil(H/s), ceil(W/s))``."""
         return self.features(images).outputs
 
     def features(self, images: torch.Tensor) -> Features:
@@ -193,6 +199,8 @@ class CenterNet(nn.Module):
         f16 = self.stage16(f8)
         top = F.interpolate(self.lat16(f16), scale_factor=2.0, mode="nearest") + self.lat8(f8)
         top = F.interpolate(top, scale_factor=2.0, mode="nearest") + self.lat4(f4)
+        if self.lat2 is not None:
+            top = F.interpolate(top, scale_factor=2.0, mode="nearest") + self.lat2(f2)
         y = self.neck(top)
         out = torch.cat([self.heat(y), self.regress(y)], dim=1)
         stride = self.config.stride

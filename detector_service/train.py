@@ -171,6 +171,14 @@ def train(
     )
     if len(dataset) == 0:
         raise DatasetError(f"{config.data}: the train split is empty")
+    if config.precision == "bf16" and native_bf16() is False:
+        print(
+            "chaser detector train: this CPU has no native bfloat16 "
+            f"({' or '.join(BF16_CPU_FLAGS)}): --precision bf16 is emulated and runs "
+            "several times slower than fp32",
+            file=sys.stderr,
+            flush=True,
+        )
     decode_start = clock()
     if config.cache_frames:  # before the clock starts: it times training, not decoding
         dataset.preload(threads=config.threads)
@@ -286,6 +294,30 @@ def _seed_worker(worker: int) -> None:
     dataset = info.dataset
     assert isinstance(dataset, YoloDataset)
     dataset.rng = np.random.default_rng([info.seed % 2**32, worker])
+
+
+BF16_CPU_FLAGS = ("avx512_bf16", "amx_bf16")
+"""The x86 features that run bfloat16 convolutions natively (``/proc/cpuinfo`` names)."""
+
+
+def native_bf16(cpuinfo: Path = Path("/proc/cpuinfo")) -> bool | None:
+    """Whether this CPU runs bfloat16 natively; None where its flags cannot be read.
+
+    Why ask: without it oneDNN emulates bfloat16, and ``--precision bf16`` is not a
+    little slower but several times slower (on an AVX2-only AMD EPYC, 28 against 244
+    images/s in float32, the shipped recipe's model), where the dev machine's AVX-512
+    BF16 makes it ~1.5x faster.
+    """
+    try:
+        text = cpuinfo.read_text()
+    except OSError:
+        return None
+    flags = {
+        flag for line in text.splitlines() if line.startswith("flags") for flag in line.split()
+    }
+    if not flags:
+        return None
+    return any(flag in flags for flag in BF16_CPU_FLAGS)
 
 
 def _stop_reason(steps: int, epoch_steps: int, planned: int) -> str:
@@ -418,6 +450,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="backbone widths at strides 2, 4, 8, 16, e.g. 8,16,64,128 "
         "(default: as the --init weights, else the model's default)",
     )
+    parser.add_argument(
+        "--stride",
+        type=int,
+        choices=(2, 4),
+        default=None,
+        help="output stride (default: as the --init weights, else 4)",
+    )
     parser.add_argument("--init", type=Path, default=None, help="fine-tune these weights")
     parser.add_argument("--eval-split", default="test", help="split evaluated after training")
 
@@ -439,6 +478,7 @@ def _architecture(
     init: Path | None,
     refine_channels: int | None,
     channels: tuple[int, int, int, int] | None = None,
+    stride: int | None = None,
 ) -> DetectorConfig:
     """The ``init`` weights' architecture (the default without), with what was asked for.
 
@@ -450,6 +490,8 @@ def _architecture(
         update["refine_channels"] = refine_channels
     if channels is not None:
         update["channels"] = channels
+    if stride is not None:
+        update["stride"] = stride
     return config.model_copy(update=update) if update else config
 
 
@@ -474,7 +516,7 @@ def _config_of(args: argparse.Namespace) -> TrainDetectorConfig:
         refine_weight=args.refine_weight,
         freeze_detector=args.freeze_detector,
         init=args.init,
-        model=_architecture(args.init, args.refine_channels, args.channels),
+        model=_architecture(args.init, args.refine_channels, args.channels, args.stride),
         evaluate_val=args.eval_split != "val",  # evaluated below, not twice
     )
 

@@ -43,7 +43,7 @@ from detector_service.model import (
     weights_extra,
 )
 from detector_service.settings import DEFAULT_WEIGHTS
-from detector_service.train import TrainDetectorConfig, _seed_worker, train
+from detector_service.train import TrainDetectorConfig, _seed_worker, native_bf16, train
 from detector_service.train import main as train_main
 from shared_schemas.config import OracleNoise
 
@@ -89,14 +89,33 @@ def test_decode_hand_made_heatmap() -> None:
     assert [d.confidence for d in dets] == pytest.approx([1 / (1 + math.exp(-3.0))])
 
 
+@pytest.mark.parametrize("stride", [4, 2])
 @pytest.mark.parametrize(("height", "width"), [(240, 320), (120, 160)])
-def test_output_shapes(height: int, width: int) -> None:
-    model = CenterNet().eval()
+def test_output_shapes(height: int, width: int, stride: int) -> None:
+    model = CenterNet(DetectorConfig(stride=stride)).eval()
     x = torch.randint(0, 256, (2, 3, height, width), dtype=torch.uint8)
     with torch.no_grad():
         out = model(x)
-    assert out.shape == (2, 5, height // 4, width // 4)
+    assert out.shape == (2, 5, height // stride, width // stride)
     assert count_parameters(model) < 400_000
+    assert (model.lat2 is not None) == (stride == 2)
+
+
+@pytest.mark.parametrize("stride", [4, 2])
+def test_outputs_that_are_the_targets_decode_to_the_labels(stride: int) -> None:
+    """Targets and decoding agree at either output stride: the heatmap's peaks with
+    the size and offset at those cells come back as the very boxes they were made of."""
+    boxes = [(41.0, 21.0, 44.0, 23.0), (100.5, 60.0, 131.0, 77.5)]  # 3x2 px and 30x17
+    t = make_targets(boxes, 160, 120, stride, regress_area="neighbourhood", min_radius=1)
+    heat = t["heatmap"]
+    assert heat.shape == (1, 120 // stride, 160 // stride)
+    logits = torch.where(heat.eq(1.0), 10.0, torch.logit(heat.clamp(1e-4, 0.9), eps=1e-4))
+    outputs = torch.cat([logits, t["size"], t["offset"]])[None]
+    (dets,) = decode(outputs, threshold=0.5, top_k=5, stride=stride)
+    found = sorted(d.box() for d in dets)
+    assert len(found) == 2
+    for got, want in zip(found, sorted(boxes), strict=True):
+        assert got == pytest.approx(want, abs=1e-4)
 
 
 def test_save_load_round_trip(tmp_path: Path) -> None:
@@ -471,6 +490,57 @@ def test_compiled_graphs_give_the_eager_boxes_per_frame_size(
                 assert a.confidence == pytest.approx(b.confidence, abs=1e-5)
     assert list(compiled.graphs) == sizes[:3]  # the fourth size ran eagerly
     assert not eager.graphs
+
+
+def test_a_stride_2_model_compiles_to_its_eager_boxes() -> None:
+    torch.manual_seed(3)
+    model = CenterNet(DetectorConfig(stride=2)).eval()
+    compiled, eager = Detector(model), Detector(model, compiled=False)
+    frame = np.random.default_rng(5).integers(0, 256, (120, 160, 3), dtype=np.uint8)
+    mine, theirs = compiled.detect(frame, 0.0), eager.detect(frame, 0.0)
+    assert len(mine) == len(theirs) == model.config.top_k
+    for a, b in zip(mine, theirs, strict=True):
+        assert a.box() == pytest.approx(b.box(), abs=1e-3)
+        assert a.confidence == pytest.approx(b.confidence, abs=1e-5)
+    assert list(compiled.graphs) == [(120, 160)]
+
+
+def test_native_bf16_is_read_from_the_cpu_flags(tmp_path: Path) -> None:
+    info = tmp_path / "cpuinfo"
+    info.write_text("processor\t: 0\nflags\t\t: fpu sse avx2 avx512f avx512_bf16\n")
+    assert native_bf16(info) is True
+    info.write_text("processor\t: 0\nflags\t\t: fpu sse avx avx2\nbugs\t\t: avx512_bf16\n")
+    assert native_bf16(info) is False  # only the flags line counts
+    info.write_text("processor\t: 0\n")
+    assert native_bf16(info) is None
+    assert native_bf16(tmp_path / "missing") is None
+
+
+def test_train_cli_sets_the_output_stride(tiny_dataset: Path, tmp_path: Path) -> None:
+    out = tmp_path / "fine.pt"
+    common = ["--data", str(tiny_dataset), "--epochs", "1", "--max-steps", "1", "--batch", "4"]
+    assert train_main([*common, "--out", str(out), "--stride", "2"]) == 0
+    model = load_weights(out)
+    assert model.config.stride == 2
+    with torch.no_grad():
+        assert model(torch.zeros(1, 3, 120, 160)).shape == (1, 5, 60, 80)
+    with pytest.raises(SystemExit) as refused:
+        train_main([*common, "--out", str(tmp_path / "bad.pt"), "--stride", "8"])
+    assert refused.value.code == 2
+    # Fine-tuning stride-4 weights at stride 2 is refused by name: they lack its layer.
+    with pytest.raises(DetectorError, match="lat2"):
+        train_main(
+            [
+                *common,
+                "--out",
+                str(tmp_path / "ft.pt"),
+                "--init",
+                str(DEFAULT_WEIGHTS),
+                "--stride",
+                "2",
+            ]
+        )
+    assert not (tmp_path / "ft.pt").exists()
 
 
 def test_train_cli_sets_the_backbone_widths(
