@@ -457,6 +457,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="output stride (default: as the --init weights, else 4)",
     )
+    parser.add_argument(
+        "--head-channels",
+        type=int,
+        default=None,
+        help="width of the head (default: as the --init weights, else the model's default)",
+    )
     parser.add_argument("--init", type=Path, default=None, help="fine-tune these weights")
     parser.add_argument("--eval-split", default="test", help="split evaluated after training")
 
@@ -479,6 +485,7 @@ def _architecture(
     refine_channels: int | None,
     channels: tuple[int, int, int, int] | None = None,
     stride: int | None = None,
+    head_channels: int | None = None,
 ) -> DetectorConfig:
     """The ``init`` weights' architecture (the default without), with what was asked for.
 
@@ -492,7 +499,10 @@ def _architecture(
         update["channels"] = channels
     if stride is not None:
         update["stride"] = stride
-    return config.model_copy(update=update) if update else config
+    if head_channels is not None:
+        update["head_channels"] = head_channels
+    # Validated again: model_copy(update=) alone would keep a width under the field's bound.
+    return DetectorConfig.model_validate({**config.model_dump(), **update}) if update else config
 
 
 def _config_of(args: argparse.Namespace) -> TrainDetectorConfig:
@@ -516,7 +526,9 @@ def _config_of(args: argparse.Namespace) -> TrainDetectorConfig:
         refine_weight=args.refine_weight,
         freeze_detector=args.freeze_detector,
         init=args.init,
-        model=_architecture(args.init, args.refine_channels, args.channels, args.stride),
+        model=_architecture(
+            args.init, args.refine_channels, args.channels, args.stride, args.head_channels
+        ),
         evaluate_val=args.eval_split != "val",  # evaluated below, not twice
     )
 

@@ -519,14 +519,17 @@ def test_native_bf16_is_read_from_the_cpu_flags(tmp_path: Path) -> None:
 def test_train_cli_sets_the_output_stride(tiny_dataset: Path, tmp_path: Path) -> None:
     out = tmp_path / "fine.pt"
     common = ["--data", str(tiny_dataset), "--epochs", "1", "--max-steps", "1", "--batch", "4"]
-    assert train_main([*common, "--out", str(out), "--stride", "2"]) == 0
+    assert train_main([*common, "--out", str(out), "--stride", "2", "--head-channels", "16"]) == 0
     model = load_weights(out)
-    assert model.config.stride == 2
+    assert (model.config.stride, model.config.head_channels) == (2, 16)
     with torch.no_grad():
         assert model(torch.zeros(1, 3, 120, 160)).shape == (1, 5, 60, 80)
     with pytest.raises(SystemExit) as refused:
         train_main([*common, "--out", str(tmp_path / "bad.pt"), "--stride", "8"])
     assert refused.value.code == 2
+    bad = [*common, "--out", str(tmp_path / "thin.pt"), "--head-channels", "4"]
+    assert train_main(bad) == 2  # under the field's least width: refused before training
+    assert not (tmp_path / "thin.pt").exists()
     # Fine-tuning stride-4 weights at stride 2 is refused by name: they lack its layer.
     with pytest.raises(DetectorError, match="lat2"):
         train_main(
