@@ -241,9 +241,7 @@ def fold_batchnorm(model: CenterNet) -> CenterNet:
     third fewer ops per frame, which matters at 160x120 where per-op overhead is a
     large share of the ~2 ms.
     """
-    folded = CenterNet(model.config)
-    folded.load_state_dict(model.state_dict())
-    folded.eval()
+    folded = copy.deepcopy(model).eval()  # a copy of the modules, whatever they are
     for block in folded.modules():
         if not (isinstance(block, nn.Sequential) and len(block) == 3):
             continue
@@ -258,6 +256,8 @@ def fold_batchnorm(model: CenterNet) -> CenterNet:
             conv.kernel_size,  # type: ignore[arg-type]
             conv.stride,  # type: ignore[arg-type]
             conv.padding,  # type: ignore[arg-type]
+            conv.dilation,  # type: ignore[arg-type]
+            conv.groups,
             bias=True,
         )
         with torch.no_grad():

@@ -464,6 +464,18 @@ def test_batchnorm_folding_keeps_the_outputs() -> None:
     with torch.inference_mode():
         assert torch.allclose(model(images), folded(images), atol=1e-4)
     assert Detector(model).parameters == count_parameters(model)
+    # A depthwise conv folds too: the fused conv keeps the groups (a neck tried at stride 2).
+    h = model.config.head_channels
+    model.neck = torch.nn.Sequential(
+        torch.nn.Conv2d(h, h, 3, padding=1, groups=h, bias=False),
+        torch.nn.BatchNorm2d(h),
+        torch.nn.ReLU(),
+    ).eval()
+    assert model.neck[1].running_var is not None
+    model.neck[1].running_var.uniform_(0.5, 2.0)
+    folded = fold_batchnorm(model)
+    with torch.inference_mode():
+        assert torch.allclose(model(images), folded(images), atol=1e-4)
 
 
 def test_compiled_graphs_give_the_eager_boxes_per_frame_size(
