@@ -116,8 +116,8 @@ class Features:
     """The normalised input (-1..1)."""
     stride2: torch.Tensor
     """The stride-2 features."""
-    stride4: torch.Tensor
-    """The head's features (at the output stride, 4 unless the config says 2)."""
+    head: torch.Tensor
+    """The head's features, at the output stride."""
 
 
 def _conv(c_in: int, c_out: int, stride: int = 1) -> nn.Sequential:
@@ -225,7 +225,7 @@ class CenterNet(nn.Module):
                 [
                     crop_window(features.pixels, 1, n, x0, y0, win),
                     crop_window(features.stride2, 2, n, x0, y0, win),
-                    crop_window(features.stride4, self.config.stride, n, x0, y0, win),
+                    crop_window(features.head, self.config.stride, n, x0, y0, win),
                 ]
             )
             for n, x0, y0 in windows

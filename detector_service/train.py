@@ -492,17 +492,15 @@ def _architecture(
     A width that differs from ``init``'s is refused by the loading, not here.
     """
     config = load_weights(init).config if init is not None else DetectorConfig()
-    update: dict[str, Any] = {}
-    if refine_channels is not None:
-        update["refine_channels"] = refine_channels
-    if channels is not None:
-        update["channels"] = channels
-    if stride is not None:
-        update["stride"] = stride
-    if head_channels is not None:
-        update["head_channels"] = head_channels
-    # Validated again: model_copy(update=) alone would keep a width under the field's bound.
-    return DetectorConfig.model_validate({**config.model_dump(), **update}) if update else config
+    asked = {
+        "refine_channels": refine_channels,
+        "channels": channels,
+        "stride": stride,
+        "head_channels": head_channels,
+    }
+    update = {name: value for name, value in asked.items() if value is not None}
+    # Validated, so a width under the field's bound is refused by name.
+    return DetectorConfig.model_validate({**config.model_dump(), **update})
 
 
 def _config_of(args: argparse.Namespace) -> TrainDetectorConfig:

@@ -528,46 +528,26 @@ def test_native_bf16_is_read_from_the_cpu_flags(tmp_path: Path) -> None:
     assert native_bf16(tmp_path / "missing") is None
 
 
-def test_train_cli_sets_the_output_stride(tiny_dataset: Path, tmp_path: Path) -> None:
-    out = tmp_path / "fine.pt"
-    common = ["--data", str(tiny_dataset), "--epochs", "1", "--max-steps", "1", "--batch", "4"]
-    assert train_main([*common, "--out", str(out), "--stride", "2", "--head-channels", "16"]) == 0
-    model = load_weights(out)
-    assert (model.config.stride, model.config.head_channels) == (2, 16)
-    with torch.no_grad():
-        assert model(torch.zeros(1, 3, 120, 160)).shape == (1, 5, 60, 80)
-    with pytest.raises(SystemExit) as refused:
-        train_main([*common, "--out", str(tmp_path / "bad.pt"), "--stride", "8"])
-    assert refused.value.code == 2
-    bad = [*common, "--out", str(tmp_path / "thin.pt"), "--head-channels", "4"]
-    assert train_main(bad) == 2  # under the field's least width: refused before training
-    assert not (tmp_path / "thin.pt").exists()
-    # Fine-tuning stride-4 weights at stride 2 is refused by name: they lack its layer.
-    with pytest.raises(DetectorError, match="lat2"):
-        train_main(
-            [
-                *common,
-                "--out",
-                str(tmp_path / "ft.pt"),
-                "--init",
-                str(DEFAULT_WEIGHTS),
-                "--stride",
-                "2",
-            ]
-        )
-    assert not (tmp_path / "ft.pt").exists()
-
-
-def test_train_cli_sets_the_backbone_widths(
+def test_train_cli_sets_the_architecture(
     tiny_dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     out = tmp_path / "wide.pt"
     common = ["--data", str(tiny_dataset), "--epochs", "1", "--max-steps", "1", "--batch", "4"]
     assert train_main([*common, "--out", str(out), "--channels", "4,8,12,24"]) == 0
     assert load_weights(out).config.channels == (4, 8, 12, 24)
-    with pytest.raises(SystemExit) as refused:
-        train_main([*common, "--out", str(tmp_path / "bad.pt"), "--channels", "8,16"])
-    assert refused.value.code == 2
+    fine = tmp_path / "fine.pt"
+    assert train_main([*common, "--out", str(fine), "--stride", "2", "--head-channels", "16"]) == 0
+    model = load_weights(fine)
+    assert (model.config.stride, model.config.head_channels) == (2, 16)
+    with torch.no_grad():
+        assert model(torch.zeros(1, 3, 120, 160)).shape == (1, 5, 60, 80)
+    for bad in (["--channels", "8,16"], ["--stride", "8"]):
+        with pytest.raises(SystemExit) as refused:
+            train_main([*common, "--out", str(tmp_path / "bad.pt"), *bad])
+        assert refused.value.code == 2
+    thin = [*common, "--out", str(tmp_path / "thin.pt"), "--head-channels", "4"]
+    assert train_main(thin) == 2  # under the field's least width: refused before training
+    assert not (tmp_path / "thin.pt").exists()
     # A value out of its range is refused by name, before any training.
     assert train_main([*common, "--out", str(tmp_path / "lr.pt"), "--lr", "-1"]) == 2
     assert "lr\n  Input should be greater than 0" in capsys.readouterr().err
@@ -585,6 +565,10 @@ def test_train_cli_sets_the_backbone_widths(
                 "8,16,48,96",
             ]
         )
+    assert not (tmp_path / "ft.pt").exists()
+    # Fine-tuning stride-4 weights at stride 2 is refused by name: they lack its layer.
+    with pytest.raises(DetectorError, match="lat2"):
+        train_main([*common, "--out", str(tmp_path / "ft.pt"), "--init", str(out), "--stride", "2"])
     assert not (tmp_path / "ft.pt").exists()
 
 
