@@ -439,6 +439,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--refine-weight", type=float, default=d.refine_weight)
     parser.add_argument(
+        "--crop",
+        type=_crop,
+        default=d.crop,
+        help="WIDTH,HEIGHT of the training crops of larger frames, e.g. 160,120 (the "
+        "default), or 'none' to train every frame whole",
+    )
+    parser.add_argument(
         "--freeze-detector",
         action="store_true",
         help="train only the edge head over the --init weights",
@@ -478,6 +485,21 @@ def _channels(text: str) -> tuple[int, int, int, int]:
     if len(widths) != 4 or min(widths) < 1:
         raise argparse.ArgumentTypeError(f"{text!r}: expected four positive widths")
     return widths[0], widths[1], widths[2], widths[3]
+
+
+def _crop(text: str) -> tuple[int, int] | None:
+    """``--crop``: two comma-separated positive sizes, or ``none``."""
+    if text.strip().lower() == "none":
+        return None
+    try:
+        width, height = (int(v) for v in text.split(","))
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: expected WIDTH,HEIGHT, e.g. 160,120, or none"
+        ) from error
+    if min(width, height) < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected two positive sizes")
+    return width, height
 
 
 def _architecture(
@@ -522,6 +544,7 @@ def _config_of(args: argparse.Namespace) -> TrainDetectorConfig:
         min_radius=args.min_radius,
         negative_weight=args.negative_weight,
         refine_weight=args.refine_weight,
+        crop=args.crop,
         freeze_detector=args.freeze_detector,
         init=args.init,
         model=_architecture(

@@ -572,6 +572,21 @@ def test_train_cli_sets_the_architecture(
     assert not (tmp_path / "ft.pt").exists()
 
 
+def test_train_cli_sets_the_crop(tiny_dataset: Path, tmp_path: Path) -> None:
+    """``--crop W,H`` trains on crops of that size (``none``: whole frames), and the
+    weights record it, so a card tells which crops its run used."""
+    common = ["--data", str(tiny_dataset), "--epochs", "1", "--max-steps", "1", "--batch", "4"]
+    for text, crop in (("96,72", [96, 72]), ("none", None)):
+        out = tmp_path / f"{text}.pt"
+        assert train_main([*common, "--out", str(out), "--crop", text]) == 0
+        assert weights_extra(out)["train"]["crop"] == crop
+    for bad in ("96", "96,x", "0,72"):
+        with pytest.raises(SystemExit) as refused:
+            train_main([*common, "--out", str(tmp_path / "bad.pt"), "--crop", bad])
+        assert refused.value.code == 2
+    assert not (tmp_path / "bad.pt").exists()
+
+
 def test_the_same_data_and_seed_train_the_same_weights(tiny_dataset: Path, tmp_path: Path) -> None:
     """With a cycle the clock never refits, a run repeats bit for bit: crops, flips and
     gains drawn in a loader process, the shipped recipe's losses."""
