@@ -28,7 +28,7 @@ from typing import Any, Literal
 import numpy as np
 import torch
 import torch.nn.functional as F
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, PositiveInt, ValidationError
 from torch import nn
 
 from detector_service.refine import box_from_logits, crop_window, window_origin
@@ -60,7 +60,7 @@ class DetectorConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    channels: tuple[int, int, int, int] = Field(
+    channels: tuple[PositiveInt, PositiveInt, PositiveInt, PositiveInt] = Field(
         (8, 16, 48, 96),
         description="widths at strides 2, 4, 8 and 16: thin where the maps are large "
         "(that is where the time goes), wide where they are small",

@@ -19,7 +19,7 @@ from typing import Any, Literal
 
 import numpy as np
 import torch
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, PositiveInt
 from torch.utils.data import DataLoader, get_worker_info
 
 from detector_service.data import DatasetError, ResolutionBatchSampler, YoloDataset
@@ -116,7 +116,7 @@ class TrainDetectorConfig(BaseModel):
     )
     init: Path | None = Field(None, description="start from these weights (fine-tuning)")
     flip_prob: float = Field(0.5, ge=0.0, le=1.0)
-    crop: tuple[int, int] | None = Field(
+    crop: tuple[PositiveInt, PositiveInt] | None = Field(
         (160, 120),
         description="(width, height) training crops of larger frames, placed to hold the "
         "whole box; None trains every frame whole",
@@ -474,32 +474,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--eval-split", default="test", help="split evaluated after training")
 
 
-def _channels(text: str) -> tuple[int, int, int, int]:
-    """``--channels``: four comma-separated positive widths."""
-    try:
-        widths = tuple(int(v) for v in text.split(","))
-    except ValueError as error:
-        raise argparse.ArgumentTypeError(
-            f"{text!r}: expected four integers, e.g. 8,16,48,96"
-        ) from error
-    if len(widths) != 4 or min(widths) < 1:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected four positive widths")
-    return widths[0], widths[1], widths[2], widths[3]
+def _channels(text: str) -> tuple[int, ...]:
+    """``--channels``: four comma-separated widths."""
+    return _integers(text, 4, "8,16,48,96")
 
 
-def _crop(text: str) -> tuple[int, int] | None:
-    """``--crop``: two comma-separated positive sizes, or ``none``."""
-    if text.strip().lower() == "none":
-        return None
+def _crop(text: str) -> tuple[int, ...] | None:
+    """``--crop``: WIDTH,HEIGHT, or ``none``."""
+    return None if text.strip().lower() == "none" else _integers(text, 2, "160,120")
+
+
+def _integers(text: str, count: int, example: str) -> tuple[int, ...]:
+    """``count`` comma-separated integers. Their bounds are the config fields' own, so a
+    value under one is refused by the field's name, from the CLI as from Python."""
     try:
-        width, height = (int(v) for v in text.split(","))
-    except ValueError as error:
+        values = tuple(int(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) != count:
         raise argparse.ArgumentTypeError(
-            f"{text!r}: expected WIDTH,HEIGHT, e.g. 160,120, or none"
-        ) from error
-    if min(width, height) < 1:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected two positive sizes")
-    return width, height
+            f"{text!r}: expected {count} comma-separated integers, e.g. {example}"
+        )
+    return values
 
 
 def _architecture(

@@ -548,6 +548,9 @@ def test_train_cli_sets_the_architecture(
     thin = [*common, "--out", str(tmp_path / "thin.pt"), "--head-channels", "4"]
     assert train_main(thin) == 2  # under the field's least width: refused before training
     assert not (tmp_path / "thin.pt").exists()
+    none = [*common, "--out", str(tmp_path / "thin.pt"), "--channels", "8,0,48,96"]
+    assert train_main(none) == 2
+    assert not (tmp_path / "thin.pt").exists()
     # A value out of its range is refused by name, before any training.
     assert train_main([*common, "--out", str(tmp_path / "lr.pt"), "--lr", "-1"]) == 2
     assert "lr\n  Input should be greater than 0" in capsys.readouterr().err
@@ -572,7 +575,9 @@ def test_train_cli_sets_the_architecture(
     assert not (tmp_path / "ft.pt").exists()
 
 
-def test_train_cli_sets_the_crop(tiny_dataset: Path, tmp_path: Path) -> None:
+def test_train_cli_sets_the_crop(
+    tiny_dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     """``--crop W,H`` trains on crops of that size (``none``: whole frames), and the
     weights record it, so a card tells which crops its run used."""
     common = ["--data", str(tiny_dataset), "--epochs", "1", "--max-steps", "1", "--batch", "4"]
@@ -580,11 +585,18 @@ def test_train_cli_sets_the_crop(tiny_dataset: Path, tmp_path: Path) -> None:
         out = tmp_path / f"{text}.pt"
         assert train_main([*common, "--out", str(out), "--crop", text]) == 0
         assert weights_extra(out)["train"]["crop"] == crop
-    for bad in ("96", "96,x", "0,72"):
+    for bad in ("96", "96,x", "96,72,3"):  # not two integers: argparse refuses them
         with pytest.raises(SystemExit) as refused:
             train_main([*common, "--out", str(tmp_path / "bad.pt"), "--crop", bad])
         assert refused.value.code == 2
+    # A size under 1 is the field's to refuse, by name, from the CLI as from Python.
+    assert train_main([*common, "--out", str(tmp_path / "bad.pt"), "--crop", "0,72"]) == 2
+    assert "crop.0\n  Input should be greater than 0" in capsys.readouterr().err
     assert not (tmp_path / "bad.pt").exists()
+    with pytest.raises(ValueError, match=r"crop\.1"):
+        TrainDetectorConfig(data=tiny_dataset, out=tmp_path / "bad.pt", crop=(96, -1))
+    with pytest.raises(ValueError, match=r"channels\.1"):
+        DetectorConfig(channels=(8, 0, 48, 96))
 
 
 def test_the_same_data_and_seed_train_the_same_weights(tiny_dataset: Path, tmp_path: Path) -> None:
