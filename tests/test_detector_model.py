@@ -548,8 +548,8 @@ def test_train_cli_sets_the_architecture(
     thin = [*common, "--out", str(tmp_path / "thin.pt"), "--head-channels", "4"]
     assert train_main(thin) == 2  # under the field's least width: refused before training
     assert not (tmp_path / "thin.pt").exists()
-    none = [*common, "--out", str(tmp_path / "thin.pt"), "--channels", "8,0,48,96"]
-    assert train_main(none) == 2
+    zero = [*common, "--out", str(tmp_path / "thin.pt"), "--channels", "8,0,48,96"]
+    assert train_main(zero) == 2  # a width of 0: the field refuses it by name
     assert not (tmp_path / "thin.pt").exists()
     # A value out of its range is refused by name, before any training.
     assert train_main([*common, "--out", str(tmp_path / "lr.pt"), "--lr", "-1"]) == 2
