@@ -38,7 +38,10 @@ from trainer_client.local_server import free_port
 TOKEN = "multi-host-token"
 SIM_PORT = 8100
 DETECTOR_PORT = 8200
-STEPS = 500
+# Room after the host returns: up to a probe interval (2 s) of stepping before the trainer
+# sees it, then an episode (25 steps an env) before a slot goes home. 500 ran out on a
+# fast machine.
+STEPS = 2000
 ENVS = 4
 WAIT_S = 90.0
 NETNS_REASON = namespaces_unavailable()
