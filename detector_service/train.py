@@ -481,7 +481,7 @@ def _channels(text: str) -> tuple[int, ...]:
 
 def _crop(text: str) -> tuple[int, ...] | None:
     """``--crop``: WIDTH,HEIGHT, or ``none``."""
-    return None if text.strip().lower() == "none" else _integers(text, 2, "160,120")
+    return None if text.strip().lower() == "none" else _integers(text, 2, "160,120, or none")
 
 
 def _integers(text: str, count: int, example: str) -> tuple[int, ...]:
