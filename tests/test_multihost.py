@@ -38,10 +38,12 @@ from trainer_client.local_server import free_port
 TOKEN = "multi-host-token"
 SIM_PORT = 8100
 DETECTOR_PORT = 8200
-# Room after the host returns: up to a probe interval (2 s) of stepping before the trainer
-# sees it, then an episode (25 steps an env) before a slot goes home. 500 ran out on a
-# fast machine.
-STEPS = 2000
+# Room after the host returns: up to a probe interval of stepping before the trainer sees
+# it, then an episode (25 steps an env) before a slot goes home. At the default 2 s
+# interval, 500 steps ran out on a fast machine; at 0.2 s a returning host is seen within
+# a few steps.
+STEPS = 800
+PROBE_INTERVAL_S = 0.2
 ENVS = 4
 WAIT_S = 90.0
 NETNS_REASON = namespaces_unavailable()
@@ -64,6 +66,7 @@ def train_config(path: Path) -> Path:
         "seed": 5,
         "threads": 1,
         "log_every": 20,
+        "probe_interval_s": PROBE_INTERVAL_S,
         "checkpoint_every": 100_000,
         "tensorboard": False,
         "progress": False,

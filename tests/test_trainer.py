@@ -310,30 +310,40 @@ def test_killed_training_resumes_to_the_planned_step_count(
     assert again.returncode == 2 and "--resume" in again.stdout
 
 
-def test_training_survives_a_sim_server_dying(servers: list[str], tmp_path: Path) -> None:
+def test_training_survives_a_sim_server_dying_and_takes_it_back(
+    servers: list[str], tmp_path: Path
+) -> None:
     doomed = LocalSimServer(log_path=tmp_path / "doomed.log")
     url = doomed.start()
-    config = tiny_train_config(tmp_path / "run", [servers[0], url], steps=400)
+    reborn = LocalSimServer(port=doomed.port, log_path=tmp_path / "reborn.log")
+    env = EnvConfig(scenario="straight", max_steps=20, lost_limit=100_000)
+    config = tiny_train_config(
+        tmp_path / "run", [servers[0], url], steps=400, env=env, probe_interval_s=0.1
+    )
     trainer = Trainer(config)
-    killer_armed = {"done": False}
     original_learn = trainer._learn
 
-    def learn_and_kill(count: int) -> list[dict[str, float]]:
-        if trainer.steps >= 150 and not killer_armed["done"]:
-            killer_armed["done"] = True
-            doomed.kill()
+    def learn_then_kill_then_restart(count: int) -> list[dict[str, float]]:
+        # In the learner's thread: the run is held while the server starts again.
+        if 150 <= trainer.steps < 200:
+            doomed.kill()  # once: a dead server is left alone
+        elif trainer.steps >= 200 and reborn.process is None:
+            reborn.start()
         return original_learn(count)
 
-    trainer._learn = learn_and_kill  # type: ignore[method-assign]
+    trainer._learn = learn_then_kill_then_restart  # type: ignore[method-assign]
     try:
         summary = trainer.train()
     finally:
         doomed.stop()
-    assert killer_armed["done"]
+        reborn.stop()
+    assert trainer.vec is not None and trainer.vec.probe_interval_s == 0.1
     assert summary["steps"] == 400
-    assert any(e.startswith("server_down") for e in summary["sim_events"])
     events = [json.loads(line) for line in (tmp_path / "run" / "events.jsonl").open()]
-    assert {"server_down", "env_moved"} <= {e["kind"] for e in events}
+    kinds = [(e["kind"], e["url"]) for e in events]
+    down, up = kinds.index(("server_down", url)), kinds.index(("server_up", url))
+    assert ("env_moved", servers[0]) in kinds[down:up], "the dead server's env moved over"
+    assert ("env_moved", url) in kinds[up:], "and went home once its server answered again"
     assert len(trainer.buffer) == 400
 
 

@@ -66,6 +66,18 @@ class TrainConfig(BaseModel):
     )
     checkpoint_every: int = Field(10_000, ge=1, description="env transitions between saves")
     log_every: int = Field(1_000, ge=1, description="env transitions between train rows")
+    probe_interval_s: float = Field(
+        2.0,
+        gt=0.0,
+        le=600.0,
+        description="seconds between probes of a sim server that is down: how soon a "
+        "returning host is seen and gets its envs back (at their episode ends)",
+    )
+    outage_timeout_s: float = Field(
+        300.0,
+        gt=0.0,
+        description="seconds training waits with every sim server down before it stops",
+    )
     tensorboard: bool = True
     progress: bool = True
     env: EnvConfig = EnvConfig()
@@ -251,7 +263,14 @@ class Trainer:
         run_log = RunLog(
             out, tensorboard=cfg.tensorboard, resume_step=self.steps if self.resumed else None
         )
-        self.vec = vec = RemoteVectorEnv(cfg.sims, cfg.envs, cfg.env, seed=cfg.seed)
+        self.vec = vec = RemoteVectorEnv(
+            cfg.sims,
+            cfg.envs,
+            cfg.env,
+            seed=cfg.seed,
+            probe_interval_s=cfg.probe_interval_s,
+            outage_timeout_s=cfg.outage_timeout_s,
+        )
         if self._vec_state:
             vec.load_state_dict(self._vec_state)
         bar = _progress(cfg.steps, self.steps, cfg.progress)
