@@ -347,6 +347,34 @@ def test_training_survives_a_sim_server_dying_and_takes_it_back(
     assert len(trainer.buffer) == 400
 
 
+def test_training_gives_up_after_its_outage_timeout_and_keeps_a_checkpoint(
+    tmp_path: Path,
+) -> None:
+    doomed = LocalSimServer(log_path=tmp_path / "doomed.log")
+    url = doomed.start()
+    config = tiny_train_config(
+        tmp_path / "run", [url], steps=400, probe_interval_s=0.1, outage_timeout_s=1.5
+    )
+    trainer = Trainer(config)
+    original_learn = trainer._learn
+
+    def learn_then_kill(count: int) -> list[dict[str, float]]:
+        if trainer.steps >= 60:
+            doomed.kill()  # the only server: nothing is left to move to
+        return original_learn(count)
+
+    trainer._learn = learn_then_kill  # type: ignore[method-assign]
+    started = time.monotonic()
+    try:
+        with pytest.raises(AllSimsUnavailable, match=r"no sim server answered for 1\.5 s"):
+            trainer.train()
+    finally:
+        doomed.stop()
+    assert time.monotonic() - started < 60, "the wait is the config's 1.5 s, not the 300 s default"
+    saved = torch.load(tmp_path / "run" / CHECKPOINT_NAME, weights_only=False)
+    assert 60 <= saved["steps"] < 400, "what was learned before the outage is kept"
+
+
 def test_vector_env_starts_without_a_dead_server_and_refuses_when_none_answers(
     servers: list[str],
 ) -> None:

@@ -242,9 +242,7 @@ class RemoteVectorEnv(gym.vector.VectorEnv[np.ndarray, np.ndarray, np.ndarray]):
                 return alive
             time.sleep(min(self.probe_interval_s, max(0.0, deadline - time.monotonic())))
         urls = ", ".join(s.url for s in self.servers)
-        raise AllSimsUnavailable(
-            f"no sim server answered for {self.outage_timeout_s:.0f} s: {urls}"
-        )
+        raise AllSimsUnavailable(f"no sim server answered for {self.outage_timeout_s:g} s: {urls}")
 
     # ---- episodes -------------------------------------------------------------------
 
