@@ -39,7 +39,12 @@ from trainer_client.pid import PIDConfig, PIDController
 from trainer_client.policy import POLICY_FORMAT
 from trainer_client.replay import ReplayBuffer
 from trainer_client.run_log import RunLog
-from trainer_client.vector_env import AllSimsUnavailable, RemoteVectorEnv
+from trainer_client.vector_env import (
+    OUTAGE_TIMEOUT_S,
+    PROBE_INTERVAL_S,
+    AllSimsUnavailable,
+    RemoteVectorEnv,
+)
 
 log = logging.getLogger(__name__)
 
@@ -67,14 +72,14 @@ class TrainConfig(BaseModel):
     checkpoint_every: int = Field(10_000, ge=1, description="env transitions between saves")
     log_every: int = Field(1_000, ge=1, description="env transitions between train rows")
     probe_interval_s: float = Field(
-        2.0,
+        PROBE_INTERVAL_S,
         gt=0.0,
         le=600.0,
         description="seconds between probes of a sim server that is down: how soon a "
         "returning host is seen and gets its envs back (at their episode ends)",
     )
     outage_timeout_s: float = Field(
-        300.0,
+        OUTAGE_TIMEOUT_S,
         gt=0.0,
         description="seconds training waits with every sim server down before it stops",
     )

@@ -42,6 +42,10 @@ log = logging.getLogger(__name__)
 
 NOT_FOUND = 404
 SERVICE_UNAVAILABLE = 503
+PROBE_INTERVAL_S = 2.0
+"""Seconds between probes of a server that is down, unless a caller sets its own."""
+OUTAGE_TIMEOUT_S = 300.0
+"""Seconds to wait with every server down before ``AllSimsUnavailable``."""
 
 
 class AllSimsUnavailable(Exception):
@@ -97,8 +101,8 @@ class RemoteVectorEnv(gym.vector.VectorEnv[np.ndarray, np.ndarray, np.ndarray]):
         seed: int = 0,
         timeout_s: float = 30.0,
         retry: RetryPolicy | None = None,
-        probe_interval_s: float = 2.0,
-        outage_timeout_s: float = 300.0,
+        probe_interval_s: float = PROBE_INTERVAL_S,
+        outage_timeout_s: float = OUTAGE_TIMEOUT_S,
         autoreset: bool = True,
         lanes: list[int] | None = None,
     ) -> None:
