@@ -59,7 +59,9 @@ def create_app(
     """The app of one worker; sets this process's torch thread count first."""
     settings = settings or DetectorServerSettings()
     torch.set_num_threads(settings.torch_threads)
-    service = service or DetectorService.from_file(settings.weights, settings.edge_head)
+    service = service or DetectorService.from_file(
+        settings.weights, settings.edge_head, settings.crop_stage
+    )
     app = Flask("chaser_detector")
     app.config["MAX_CONTENT_LENGTH"] = settings.max_body_bytes
     app.extensions["chaser_detector"] = service

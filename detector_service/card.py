@@ -207,6 +207,7 @@ def make_card(
         "train": extra.get("train"),
         "run": extra.get("run") or run_summary,
         "init": extra.get("init"),
+        "crops": extra.get("crops"),
         "data": str(data),
         "dataset": _dataset_config(data),
         "dataset_digests": _dataset_digests(data),
@@ -221,7 +222,7 @@ def make_card(
         "threshold_sweep_val": sweep,
         **({"threshold_sweep_calib": rule_sweep} if rule_split == "calib" else {}),
         "test": evaluation,
-        **_without_edge_head(weights, data, model, frames),
+        **_without_second_stage(weights, data, model, frames),
         "latency_ms_one_thread": latency_ms(Detector(model), frames=frames),
         "oracle_noise": oracle_noise(evaluation).model_dump(mode="json"),
     }
@@ -251,21 +252,25 @@ def _dataset_digests(data: Path) -> dict[str, Any] | None:
     return digests
 
 
-def _without_edge_head(
+def _without_second_stage(
     weights: Path, data: Path, model: CenterNet, frames: dict[tuple[int, int], np.ndarray]
 ) -> dict[str, Any]:
-    """The test split and the latency with the edge head switched off, when there is one:
-    what ``chaser detector serve --no-edge-head`` trades for its lower latency."""
-    if model.refine is None:
+    """The test split and the latency with the edge head or the crop stage switched off,
+    when the weights have one: what ``chaser detector serve --no-edge-head`` or
+    ``--no-crop-stage`` trades for its lower latency (at the weights' threshold)."""
+    if model.refine is not None:
+        name, evaluation = "edge_head", evaluate(weights, data, "test", edge_head=False)
+        detector = Detector(model, refine=False)
+    elif model.crops is not None:
+        name, evaluation = "crop_stage", evaluate(weights, data, "test", crop_stage=False)
+        detector = Detector(model, crop_stage=False)
+    else:
         return {}
-    evaluation = evaluate(weights, data, "test", edge_head=False)
-    keep = ("detection_rate", "mean_iou", "precision", "recall", "edge_jitter")
+    keep = ("detection_rate", "mean_iou", "precision", "recall", "edge_jitter", "misses")
     return {
-        "test_without_edge_head": {k: evaluation[k] for k in keep}
+        f"test_without_{name}": {k: evaluation[k] for k in keep}
         | {"by_resolution": evaluation["by_resolution"]},
-        "latency_ms_one_thread_without_edge_head": latency_ms(
-            Detector(model, refine=False), frames=frames
-        ),
+        f"latency_ms_one_thread_without_{name}": latency_ms(detector, frames=frames),
     }
 
 

@@ -23,6 +23,14 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
 
     add_train_arguments(train)
     train.set_defaults(func=_train)
+    train_crops = sub.add_parser(
+        "train-crops",
+        help="train the crop stage over one-stage weights: both stages in one weights file",
+    )
+    from detector_service.train_crops import add_arguments as add_train_crops_arguments
+
+    add_train_crops_arguments(train_crops)
+    train_crops.set_defaults(func=_train_crops)
     evaluate = sub.add_parser(
         "evaluate", help="score weights on a split: detection rate and its breakdowns, as JSON"
     )
@@ -78,6 +86,14 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
         default=None,
         help="return the regressed boxes unsnapped (CHASER_DETECTOR_EDGE_HEAD=false)",
     )
+    serve.add_argument(
+        "--no-crop-stage",
+        dest="crop_stage",
+        action="store_false",
+        default=None,
+        help="the first stage's peaks alone, not looked at again "
+        "(CHASER_DETECTOR_CROP_STAGE=false)",
+    )
     serve.set_defaults(func=_serve)
 
     openapi = sub.add_parser("openapi", help="print the service's OpenAPI document")
@@ -92,6 +108,12 @@ def _dataset(args: argparse.Namespace) -> int:
 
 def _train(args: argparse.Namespace) -> int:
     from detector_service.train import run
+
+    return run(args)
+
+
+def _train_crops(args: argparse.Namespace) -> int:
+    from detector_service.train_crops import run
 
     return run(args)
 
@@ -128,6 +150,7 @@ def _serve(args: argparse.Namespace) -> int:
         "graceful_timeout_s": args.graceful_timeout,
         "access_log": args.access_log,
         "edge_head": args.edge_head,
+        "crop_stage": args.crop_stage,
     }
     try:
         settings = DetectorServerSettings.from_env(

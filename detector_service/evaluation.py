@@ -207,9 +207,11 @@ def evaluate(
     threshold: float | None = None,
     threads: int | None = None,
     edge_head: bool = True,
+    crop_stage: bool = True,
 ) -> dict[str, Any]:
     """Precision, recall, mean IoU and detection rate on one split, with breakdowns
-    (the boxes snapped by the weights' edge head unless ``edge_head`` is False).
+    (the boxes snapped by the weights' edge head unless ``edge_head`` is False, and
+    looked at again by their crop stage unless ``crop_stage`` is False).
 
     * precision / recall: every detection above the threshold, greedily matched at
       IoU >= 0.5 (a split with no detections has precision ``None``);
@@ -235,7 +237,7 @@ def evaluate(
         torch.set_num_threads(threads)
     root = Path(dataset_dir)
     data = YoloDataset(root, split)
-    detector = Detector(load_weights(weights), refine=edge_head)
+    detector = Detector(load_weights(weights), refine=edge_head, crop_stage=crop_stage)
     overall = _Tally()
     by_distance = {name: _Tally() for name, _, _ in DISTANCE_BUCKETS}
     by_box_size = {name: _Tally() for name, _, _ in SIZE_BUCKETS}
@@ -317,6 +319,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_false",
         help="score the regressed boxes unsnapped",
     )
+    parser.add_argument(
+        "--no-crop-stage",
+        dest="crop_stage",
+        action="store_false",
+        help="score the first stage's peaks alone",
+    )
     parser.add_argument("--out", type=Path, default=None, help="also write the JSON here")
 
 
@@ -329,7 +337,13 @@ def run(args: argparse.Namespace) -> int:
     if problem is None:
         try:
             report = evaluate(
-                args.weights, args.data, args.split, args.threshold, args.threads, args.edge_head
+                args.weights,
+                args.data,
+                args.split,
+                args.threshold,
+                args.threads,
+                args.edge_head,
+                args.crop_stage,
             )
         except DetectorError as exc:  # unreadable weights, a split that is not there
             problem = str(exc)

@@ -107,17 +107,22 @@ def giou_loss(
     pred = _centre_boxes(outputs[:, 1:5].permute(0, 2, 3, 1)[cells], stride)
     truth = torch.cat([targets["size"], targets["offset"]], dim=1).permute(0, 2, 3, 1)
     true = _centre_boxes(truth[cells], stride)
+    w = weights[cells]
+    return ((1.0 - box_giou(pred, true)) * w).sum() / w.sum()
+
+
+def box_giou(pred: torch.Tensor, true: torch.Tensor) -> torch.Tensor:
+    """``(K,)`` generalised IoU of ``(K, 4)`` boxes ``(x_low, y_low, x_high, y_high)``;
+    a predicted box turned inside out counts as empty."""
     lo, hi = torch.maximum(pred[:, :2], true[:, :2]), torch.minimum(pred[:, 2:], true[:, 2:])
     inter = (hi - lo).clamp(min=0).prod(dim=1)
-    area_p = (pred[:, 2:] - pred[:, :2]).prod(dim=1)
+    area_p = (pred[:, 2:] - pred[:, :2]).clamp(min=0).prod(dim=1)
     area_t = (true[:, 2:] - true[:, :2]).prod(dim=1)
     union = area_p + area_t - inter
     hull = (torch.maximum(pred[:, 2:], true[:, 2:]) - torch.minimum(pred[:, :2], true[:, :2])).prod(
         dim=1
     )
-    giou = inter / union.clamp(min=1e-6) - (hull - union) / hull.clamp(min=1e-6)
-    w = weights[cells]
-    return ((1.0 - giou) * w).sum() / w.sum()
+    return inter / union.clamp(min=1e-6) - (hull - union) / hull.clamp(min=1e-6)
 
 
 def detection_loss(

@@ -28,9 +28,16 @@ from typing import Any, Literal
 import numpy as np
 import torch
 import torch.nn.functional as F
-from pydantic import BaseModel, ConfigDict, Field, PositiveInt, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, PositiveInt, ValidationError, model_validator
 from torch import nn
 
+from detector_service.crops import (
+    CropStageConfig,
+    boxes_from_window,
+    crop_windows,
+    log_scales,
+    window_sides,
+)
 from detector_service.refine import box_from_logits, crop_window, window_origin
 
 WEIGHTS_FORMAT = "chaser-detector/1"
@@ -89,6 +96,17 @@ class DetectorConfig(BaseModel):
         description="boxes whose longer side is at most this many pixels are refined; "
         "at larger sizes a pixel is a small part of the IoU",
     )
+    crop_stage: CropStageConfig | None = Field(
+        None,
+        description="the second stage that looks again at each peak through a window of "
+        "the frame (see detector_service.crops); None: one stage",
+    )
+
+    @model_validator(mode="after")
+    def _one_box_refiner(self) -> DetectorConfig:
+        if self.crop_stage is not None and self.refine_channels:
+            raise ValueError("a model has the edge head or the crop stage, not both")
+        return self
 
 
 @dataclass(frozen=True, slots=True)
@@ -151,6 +169,36 @@ class EdgeHead(nn.Module):
         return out
 
 
+class CropNet(nn.Module):
+    """The crop stage: for each window, the logit of "a drone is centred here" and its
+    box (window pixels from the window's centre; ``detector_service.crops``).
+
+    Full resolution first, where a drone of a few pixels has its edges, then two
+    stride-2 steps and a fully connected layer: a box is a position, so the map is
+    flattened rather than pooled. The window's scale (its log) goes in
+    beside it, since the same window pixels mean a different blur and noise per scale.
+    """
+
+    def __init__(self, config: CropStageConfig) -> None:
+        super().__init__()
+        w, win = config.width, config.window
+        self.body = nn.Sequential(
+            _conv(3, w), _conv(w, w), _conv(w, 2 * w, 2), _conv(2 * w, 2 * w),
+            _conv(2 * w, 64, 2), _conv(64, 64),
+        )  # fmt: skip
+        self.head = nn.Sequential(
+            nn.Linear(64 * (win // 4) ** 2 + 1, 128), nn.ReLU(inplace=True), nn.Linear(128, 5)
+        )
+
+    def forward(self, windows: torch.Tensor, log_scales: torch.Tensor) -> torch.Tensor:
+        """``(K, 3, win, win)`` RGB in 0..255 and their ``(K,)`` ``crops.log_scales`` →
+        ``(K, 5)``: the logit and the box."""
+        x = windows.float() * (1.0 / 127.5) - 1.0
+        features = self.body(x).flatten(1)
+        out: torch.Tensor = self.head(torch.cat([features, log_scales[:, None].float()], dim=1))
+        return out
+
+
 class CenterNet(nn.Module):
     """Backbone (strides 2-16), a top-down merge to the output stride and the 5-channel head."""
 
@@ -172,6 +220,8 @@ class CenterNet(nn.Module):
         self.regress = nn.Conv2d(h, 4, 1)
         r = self.config.refine_channels
         self.refine = EdgeHead(c2, h, r) if r else None
+        crop_stage = self.config.crop_stage
+        self.crops = CropNet(crop_stage) if crop_stage is not None else None
         heat_bias, regress_bias = self.heat.bias, self.regress.bias
         assert heat_bias is not None and regress_bias is not None  # nn.Conv2d(bias=True)
         nn.init.zeros_(self.regress.weight)
@@ -423,11 +473,15 @@ class Detector:
     (``compile_for_inference``), for the first ``COMPILED_SIZES`` sizes seen.
     """
 
-    def __init__(self, model: CenterNet, refine: bool = True, compiled: bool = True) -> None:
+    def __init__(
+        self, model: CenterNet, refine: bool = True, compiled: bool = True, crop_stage: bool = True
+    ) -> None:
         self.model = fold_batchnorm(model)
         self.config = model.config
         self.refine = refine and model.refine is not None
         """Snap small boxes with the edge head (when the weights have one)."""
+        self.crop_stage = crop_stage and model.crops is not None
+        """Look again at the best peaks with the crop stage (when the weights have one)."""
         self.compiled = compiled
         self.eager = _Peaks(self.model).eval()
         """``peak_tensors`` of the folded model, eagerly: the forward every graph traces."""
@@ -458,6 +512,8 @@ class Detector:
         batch = torch.from_numpy(np.stack(images_rgb)).permute(0, 3, 1, 2)
         t = self.config.threshold if threshold is None else threshold
         with torch.inference_mode():
+            if self.crop_stage:
+                return self._looked_again(images_rgb, *self._peaks(batch), t)
             if not self.refine:
                 return detections(*self._peaks(batch), t)
             features = self.model.features(batch)
@@ -496,3 +552,53 @@ class Detector:
             if box is not None:
                 result[n][k] = Detection(*box, confidence=d.confidence)
         return result
+
+    def _looked_again(
+        self,
+        images_rgb: list[np.ndarray],
+        scores: torch.Tensor,
+        boxes: torch.Tensor,
+        threshold: float,
+    ) -> list[list[Detection]]:
+        """Each frame's best peaks scored and boxed again by the crop stage.
+
+        A box's confidence is the geometric mean of the two stages' (both must agree,
+        measured the best of the ways tried to join them), so only a peak of at least
+        ``threshold**2`` can reach ``threshold``: the others cost no window.
+        """
+        stage, crops = self.config.crop_stage, self.model.crops
+        assert stage is not None and crops is not None  # self.crop_stage says so
+        first, peak_boxes = scores.float().numpy(), boxes.float().numpy()
+        owners: list[np.ndarray] = []
+        kept_scores: list[np.ndarray] = []
+        centres: list[np.ndarray] = []
+        sides: list[np.ndarray] = []
+        windows: list[np.ndarray] = []
+        for n, image in enumerate(images_rgb):
+            keep = np.flatnonzero(first[n, : stage.top_k] >= threshold * threshold)
+            box = peak_boxes[n, keep]
+            centre = (box[:, :2] + box[:, 2:]) / 2.0
+            side = window_sides(stage, np.max(box[:, 2:] - box[:, :2], axis=1))
+            owners.append(np.full(len(keep), n))
+            kept_scores.append(first[n, keep])
+            centres.append(centre)
+            sides.append(side)
+            windows.append(crop_windows(image, centre, side, stage.window))
+        found: list[list[Detection]] = [[] for _ in images_rgb]
+        side_all = np.concatenate(sides)
+        if len(side_all) == 0:
+            return found
+        centre_all = np.concatenate(centres)
+        pixels = torch.from_numpy(np.concatenate(windows)).permute(0, 3, 1, 2)
+        out = crops(pixels, torch.from_numpy(log_scales(side_all, stage.window))).float().numpy()
+        second = 1.0 / (1.0 + np.exp(-out[:, 0].astype(np.float64)))
+        confidence = np.sqrt(np.concatenate(kept_scores) * second)
+        box_all = boxes_from_window(out[:, 1:], centre_all, side_all, stage.window)
+        owner = np.concatenate(owners)
+        for k in np.argsort(-confidence, kind="stable"):
+            if confidence[k] >= threshold:  # False for NaN, as in ``detections``
+                x_low, y_low, x_high, y_high = box_all[k].tolist()
+                found[int(owner[k])].append(
+                    Detection(x_low, y_low, x_high, y_high, float(confidence[k]))
+                )
+        return found

@@ -48,12 +48,15 @@ class DetectorService:
             default_threshold=detector.config.threshold,
             top_k=detector.config.top_k,
             edge_head=detector.refine,
+            crop_stage=detector.crop_stage,
         )
 
     @classmethod
-    def from_file(cls, path: Path, edge_head: bool = True) -> DetectorService:
+    def from_file(
+        cls, path: Path, edge_head: bool = True, crop_stage: bool = True
+    ) -> DetectorService:
         """Load ``path`` (``WeightsError`` if it is missing or not a weights file)."""
-        detector = Detector(load_weights(path), refine=edge_head)
+        detector = Detector(load_weights(path), refine=edge_head, crop_stage=crop_stage)
         digest = hashlib.sha256(path.read_bytes()).hexdigest()
         return cls(detector, path.name, digest)
 

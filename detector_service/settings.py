@@ -60,3 +60,9 @@ class DetectorServerSettings(EnvSettings):
         description="snap small boxes to whole pixels with the weights' edge head, where "
         "they have one (about 0.3 ms a frame with a box); off for the least latency",
     )
+    crop_stage: bool = Field(
+        True,
+        description="score and box the best peaks again with the weights' crop stage, "
+        "where they have one (a fraction of a millisecond a window); off for the least "
+        "latency, at the one-stage detection rate",
+    )

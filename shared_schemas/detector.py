@@ -96,6 +96,10 @@ class ModelInfo(WireModel):
     edge_head: bool = Field(
         False, description="whether small boxes are snapped to whole pixels by an edge head"
     )
+    crop_stage: bool = Field(
+        False,
+        description="whether the best peaks are scored and boxed again by a crop stage",
+    )
 
 
 class DetectorLimits(WireModel):

@@ -1,0 +1,218 @@
+"""The crop stage: window geometry and targets, the two-stage decode, its training."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from pydantic import ValidationError
+
+from detector_service.card import make_card
+from detector_service.crops import (
+    NEAR_MARGIN_PX,
+    CropStageConfig,
+    boxes_from_window,
+    crop_windows,
+    log_scales,
+    window_sides,
+    window_targets,
+)
+from detector_service.dataset import DatasetConfig, generate
+from detector_service.model import (
+    CenterNet,
+    CropNet,
+    Detector,
+    DetectorConfig,
+    DetectorError,
+    fold_batchnorm,
+    load_weights,
+    save_weights,
+)
+from detector_service.service import DetectorService
+from detector_service.settings import DetectorServerSettings
+from detector_service.train_crops import TrainCropsConfig, peak_windows, train_crops
+
+
+def _frame_with_square(x0: int, y0: int, x1: int, y1: int) -> np.ndarray:
+    """A dark 160x120 frame with a white rectangle on pixels x0..x1-1, y0..y1-1."""
+    frame = np.full((120, 160, 3), 20, dtype=np.uint8)
+    frame[y0:y1, x0:x1] = 240
+    return frame
+
+
+@pytest.mark.parametrize("side", [16.0, 32.0, 48.0, 100.0])
+def test_a_window_shows_the_box_where_its_targets_say(side: float) -> None:
+    box = (70.0, 50.0, 82.0, 58.0)
+    frame = _frame_with_square(70, 50, 82, 58)
+    centre = np.array([[75.0, 55.0]], dtype=np.float32)
+    sides = np.array([side], dtype=np.float32)
+    window = crop_windows(frame, centre, sides, 32)[0]
+    positive, target = window_targets([box], centre, sides, 32)
+    assert positive[0]
+    x_lo, y_lo, x_hi, y_hi = target[0] + 16.0  # from the window's centre to its corner
+    bright = window[..., 0] > 130  # half-way between the two levels
+    cols, rows = np.flatnonzero(bright.any(axis=0)), np.flatnonzero(bright.any(axis=1))
+    # The bright pixels' centres lie inside the target box, within a window pixel of
+    # its edges (bilinear resampling smears an edge over one pixel).
+    assert x_lo - 1.0 <= cols[0] + 0.5 <= x_lo + 1.0
+    assert x_hi - 1.0 <= cols[-1] + 0.5 <= x_hi + 1.0
+    assert y_lo - 1.0 <= rows[0] + 0.5 <= y_lo + 1.0
+    assert y_hi - 1.0 <= rows[-1] + 0.5 <= y_hi + 1.0
+    # And the targets go back to the frame's box.
+    back = boxes_from_window(target, centre, sides, 32)[0]
+    np.testing.assert_allclose(back, box, atol=1e-4)
+
+
+def test_a_window_over_the_frame_edge_repeats_the_edge_pixels() -> None:
+    frame = _frame_with_square(0, 0, 4, 120)  # a bright left edge
+    window = crop_windows(frame, np.array([[2.0, 60.0]]), np.array([32.0]), 32)[0]
+    assert (window[:, :14, 0] > 200).all()  # beyond the frame: the edge column again
+    assert (window[:, 20:, 0] < 40).all()
+
+
+def test_targets_mark_the_windows_centred_near_a_drone() -> None:
+    box = (40.0, 40.0, 44.0, 43.0)
+    m = NEAR_MARGIN_PX
+    centres = np.array(
+        [[42.0, 41.5], [44.0 + m - 0.01, 41.0], [44.0 + m + 0.01, 41.0], [10.0, 10.0]],
+        dtype=np.float32,
+    )
+    positive, targets = window_targets([box], centres, np.full(4, 16.0), 32)
+    assert positive.tolist() == [True, True, False, False]
+    assert (targets[2:] == 0.0).all()
+    np.testing.assert_allclose(targets[0], [-4.0, -3.0, 4.0, 3.0])  # twice the frame's px
+
+
+def test_window_sides_follow_the_peak_and_stay_in_bounds() -> None:
+    stage = CropStageConfig()
+    sides = window_sides(stage, np.array([1.0, 10.0, 40.0, 500.0, np.nan]))
+    assert sides.tolist() == [16.0, 30.0, 120.0, 256.0, 16.0]
+    assert log_scales(np.array([32.0, 64.0]), 32).tolist() == pytest.approx([0.0, np.log(2.0)])
+    with pytest.raises(ValidationError, match="min_side"):
+        CropStageConfig(min_side=300.0)
+    with pytest.raises(ValidationError, match="not both"):
+        DetectorConfig(refine_channels=8, crop_stage=CropStageConfig())
+
+
+def test_the_crop_net_gives_a_logit_and_a_box_per_window_and_folds() -> None:
+    torch.manual_seed(0)
+    net = CropNet(CropStageConfig(width=8)).eval()
+    windows = torch.randint(0, 256, (3, 3, 32, 32), dtype=torch.uint8)
+    out = net(windows, torch.zeros(3))
+    assert out.shape == (3, 5)
+    model = CenterNet(DetectorConfig(crop_stage=CropStageConfig(width=8))).eval()
+    folded = fold_batchnorm(model)
+    assert folded.crops is not None and model.crops is not None
+    with torch.no_grad():
+        expected = model.crops(windows, torch.ones(3))
+        np.testing.assert_allclose(folded.crops(windows, torch.ones(3)), expected, atol=1e-4)
+
+
+def test_two_stages_decode_only_peaks_that_can_reach_the_threshold(tmp_path: Path) -> None:
+    torch.manual_seed(0)
+    model = CenterNet(DetectorConfig(crop_stage=CropStageConfig(width=8)))
+    path = tmp_path / "both.pt"
+    save_weights(path, model.eval())
+    loaded = load_weights(path)
+    assert loaded.crops is not None
+    both, one = Detector(loaded), Detector(loaded, crop_stage=False)
+    frame = _frame_with_square(70, 50, 76, 54)
+    peaks = one.detect(frame, 0.0)
+    every = both.detect(frame, 0.0)
+    assert 0 < len(every) <= loaded.config.crop_stage.top_k  # type: ignore[union-attr]
+    assert [d.confidence for d in every] == sorted((d.confidence for d in every), reverse=True)
+    # A box's confidence is the geometric mean of the two stages': at most its peak's root.
+    assert max(d.confidence for d in every) <= np.sqrt(peaks[0].confidence) + 1e-6
+    t = float(np.median([d.confidence for d in every]))
+    assert [d.confidence for d in both.detect(frame, t)] == [
+        d.confidence for d in every if d.confidence >= t
+    ]
+    # One frame alone and in a batch with another give the same boxes.
+    other = _frame_with_square(10, 10, 30, 30)
+    batch = both.detect_batch([frame, other], 0.0)
+    np.testing.assert_allclose([d.box() for d in batch[0]], [d.box() for d in every], atol=1e-4)
+    assert both.detect(np.zeros((120, 160, 3), np.uint8), 0.99) == []
+
+
+def test_the_service_uses_the_crop_stage_unless_told_not_to(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    torch.manual_seed(0)
+    path = tmp_path / "both.pt"
+    save_weights(path, CenterNet(DetectorConfig(crop_stage=CropStageConfig(width=8))).eval())
+    assert DetectorService.from_file(path).model_info.crop_stage is True
+    assert DetectorService.from_file(path, crop_stage=False).model_info.crop_stage is False
+    one = tmp_path / "one.pt"
+    save_weights(one, CenterNet().eval())
+    assert DetectorService.from_file(one).model_info.crop_stage is False  # none to use
+    monkeypatch.setenv("CHASER_DETECTOR_CROP_STAGE", "false")
+    assert DetectorServerSettings.from_env({}).crop_stage is False
+
+
+@pytest.fixture(scope="module")
+def drones(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("crops") / "data"
+    generate(
+        DatasetConfig(
+            out=out,
+            train=16,
+            val=2,
+            test=4,
+            calib=3,
+            resolutions=[(160, 120), (320, 240)],
+            negative_fraction=0.2,
+        )
+    )
+    return out
+
+
+def test_peak_windows_hold_the_peaks_and_jittered_drones(drones: Path) -> None:
+    from detector_service.data import YoloDataset
+
+    torch.manual_seed(0)
+    detector = Detector(CenterNet().eval())
+    data = YoloDataset(drones, "train")
+    stage = CropStageConfig()
+    windows = peak_windows(detector, data, stage, 2, np.random.default_rng(0))
+    with_drone = sum(bool(data.boxes(i)) for i in range(len(data)))
+    assert len(windows.positive) == windows.from_peaks + 2 * with_drone
+    assert windows.from_peaks <= stage.top_k * len(data)
+    assert windows.pixels.shape[1:] == (32, 32, 3)
+    # The jittered windows sit on their drone: nearly all of them are positive (a
+    # thin box's centre can move off it across its short side).
+    assert int(windows.positive.sum()) >= 0.9 * 2 * with_drone
+    assert (np.abs(windows.targets[~windows.positive]) == 0.0).all()
+
+
+def test_train_crops_keeps_the_first_stage_and_adds_the_second(
+    drones: Path, tmp_path: Path
+) -> None:
+    torch.manual_seed(0)
+    first = tmp_path / "first.pt"
+    save_weights(first, CenterNet().eval(), extra={"train": {"epochs": 1}, "run": {"steps": 3}})
+    out = tmp_path / "both.pt"
+    config = TrainCropsConfig(
+        data=drones,
+        weights=first,
+        out=out,
+        stage=CropStageConfig(width=8),
+        epochs=30,
+        batch=16,
+        lr=1e-2,
+        precision="fp32",
+    )
+    summary = train_crops(config)
+    losses = summary["epoch_losses"]
+    assert len(losses) == 30 and losses[-1] < 0.7 * losses[0]
+    before, after = load_weights(first).state_dict(), load_weights(out).state_dict()
+    for name, value in before.items():
+        assert torch.equal(value, after[name]), name
+    assert any(k.startswith("crops.") for k in after)
+    card = make_card(out, drones, "two stages")
+    assert card["architecture"]["crop_stage"]["width"] == 8
+    assert card["train"] == {"epochs": 1}  # the first stage's record, and the second's
+    assert card["crops"]["run"]["steps"] == summary["steps"] == 30 * (summary["windows"] // 16)
+    with pytest.raises(DetectorError, match="one-stage"):
+        train_crops(config.model_copy(update={"weights": out, "out": tmp_path / "x.pt"}))
