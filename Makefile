@@ -77,15 +77,20 @@ policy: venv
 # intruder 5-25 degrees under the chaser in 3 of 10), train
 # the shipped detector weights and write their model card with the measured oracle noise
 # (on 2 cores about 40-60 min for the frames and the calibration frames, 32-50 for the
-# training with its frames decoded first, 3-5 for the card, by the machine's state;
-# training takes 9 GB of memory for the decoded frames).
+# first stage's training with its frames decoded first, 3-5 for its card, which sets
+# the threshold it keeps beside the crop stage, 16 for the crop stage, 5 for the card of
+# both stages, by the machine's state; training takes 9 GB of memory for the decoded frames).
 DETECTOR_DATA_CMD := chaser detector dataset --out data/detector --train 15000 --val 2400 --test 2000 --calib 4000 --seed 0 --below-prob 0.3
-DETECTOR_TRAIN_CMD := chaser detector train --data data/detector --out detector_service/weights/detector.pt --epochs 60 --batch 32 --lr 3e-3 --seed 0 --threads 2 --workers 0 --cache-frames --precision bf16 --max-minutes 55 --eval-split val --regress-area neighbourhood --min-radius 1 --iou-weight 1 --negative-weight 10
+DETECTOR_TRAIN_CMD := chaser detector train --data data/detector --out runs/detector/one_stage.pt --epochs 60 --batch 32 --lr 3e-3 --seed 0 --threads 2 --workers 0 --cache-frames --precision bf16 --max-minutes 55 --eval-split val --regress-area neighbourhood --min-radius 1 --iou-weight 1 --negative-weight 10
+DETECTOR_CROPS_CMD := chaser detector train-crops --data data/detector --weights runs/detector/one_stage.pt --out detector_service/weights/detector.pt --epochs 12 --batch 256 --lr 3e-3 --seed 0 --threads 2 --width 24 --jitter-windows 2 --precision bf16
 detector: venv
 	$(BIN)/$(DETECTOR_DATA_CMD)
 	$(BIN)/$(DETECTOR_TRAIN_CMD)
-	$(BIN)/python -m detector_service.card --data data/detector \
+	$(BIN)/python -m detector_service.card --data data/detector --weights runs/detector/one_stage.pt \
 		--command "$(DETECTOR_DATA_CMD) && $(DETECTOR_TRAIN_CMD)"
+	$(BIN)/$(DETECTOR_CROPS_CMD)
+	$(BIN)/python -m detector_service.card --data data/detector \
+		--command "$(DETECTOR_DATA_CMD) && $(DETECTOR_TRAIN_CMD) && python -m detector_service.card --data data/detector --weights runs/detector/one_stage.pt && $(DETECTOR_CROPS_CMD)"
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache

@@ -5,8 +5,9 @@ Prints one JSON object:
 * ``in_process``: ``Detector.detect_batch`` per frame (ms) at 160x120, 320x240 and
   640x480, batch 1 and batch 16, under ``torch.set_num_threads(1)`` (one core);
 * ``with_a_drone``: one rendered 160x120 sim frame with the intruder in view (noise
-  frames hold no box, so the edge head never runs on them), with the edge head on and
-  off, in alternating rounds: what the edge head costs per frame;
+  frames hold few peaks, so a second stage seldom runs on them), with the weights'
+  second stage (edge head or crop stage) on and off, in alternating rounds: what it
+  costs per frame;
 * ``compiled_against_eager``: the same weights with and without the compiled graphs
   (``detector_service.model.compile_for_inference``) at 160x120, in alternating
   rounds: what compiling saves per frame;
@@ -160,20 +161,25 @@ def alternating(
 
 
 def with_a_drone(model: CenterNet, budget_s: float) -> dict[str, Any]:
-    """Batch-1 ms on a 160x120 frame holding the drone, edge head on against off."""
+    """Batch-1 ms on a 160x120 frame holding the drone, the weights' second stage (edge
+    head or crop stage) on against off: what it costs a frame."""
     frame = drone_frame()
-    detectors = {"edge_head": Detector(model), "no_edge_head": Detector(model, refine=False)}
+    detectors = {
+        "both_stages": Detector(model),
+        "first_stage": Detector(model, refine=False, crop_stage=False),
+    }
     medians = alternating(
         {name: functools.partial(d.detect, frame) for name, d in detectors.items()}, budget_s
     )
-    on, off = statistics.median(medians["edge_head"]), statistics.median(medians["no_edge_head"])
+    on, off = statistics.median(medians["both_stages"]), statistics.median(medians["first_stage"])
     return {
         "has_edge_head": model.refine is not None,
-        "boxes": len(detectors["edge_head"].detect(frame)),
-        "edge_head_median_ms": round(on, 3),
-        "no_edge_head_median_ms": round(off, 3),
+        "has_crop_stage": model.crops is not None,
+        "boxes": len(detectors["both_stages"].detect(frame)),
+        "both_stages_median_ms": round(on, 3),
+        "first_stage_median_ms": round(off, 3),
         "rounds_ms": medians,
-        "edge_head_cost_ms": round(on - off, 3),
+        "second_stage_cost_ms": round(on - off, 3),
     }
 
 
@@ -363,7 +369,7 @@ def main() -> None:
         "http": http,
         "ratios": ratios,
         "target_160x120_ms": TARGET_160_MS,
-        "meets_target_160x120": max(small, drone["edge_head_median_ms"]) <= TARGET_160_MS,
+        "meets_target_160x120": max(small, drone["both_stages_median_ms"]) <= TARGET_160_MS,
         "vision_loop": vision,
         "render_mask": mask,
     }

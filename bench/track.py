@@ -149,7 +149,7 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     detector = Detector.from_file(DEFAULT_WEIGHTS)
-    threshold = detector.config.threshold
+    threshold = detector.default_threshold
     seeds = [int(s) for s in args.seeds.split(",")]
     result: dict[str, Any] = {
         "machine": platform.processor() or platform.machine(),

@@ -230,7 +230,7 @@ def report(
     the misses of strong traces gather)."""
     dataset = YoloDataset(Path(data), split)
     detector = Detector(load_weights(weights))
-    cutoff = detector.config.threshold if threshold is None else threshold
+    cutoff = detector.default_threshold if threshold is None else threshold
     index = {str(record["image"]): i for i, record in enumerate(dataset.records)}
     overall = _TraceTally()
     buckets = {name: _TraceTally() for name, _, _ in DPRIME_BUCKETS}

@@ -39,6 +39,13 @@ class CropStageConfig(BaseModel):
     min_side: float = Field(16.0, gt=0.0, description="smallest window side, frame pixels")
     max_side: float = Field(256.0, gt=0.0, description="largest window side, frame pixels")
     top_k: PositiveInt = Field(5, description="most peaks of a frame looked at again")
+    first_stage_threshold: float | None = Field(
+        None,
+        gt=0.0,
+        lt=1.0,
+        description="the one-stage weights' own default threshold: the default with the "
+        "crop stage switched off (the model's threshold is for both stages)",
+    )
 
     @model_validator(mode="after")
     def _sides_ordered(self) -> CropStageConfig:

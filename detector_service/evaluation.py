@@ -248,7 +248,7 @@ def evaluate(
     hull_overall = _Tally()
     hull_by_resolution: dict[str, _Tally] = {}
     negatives = false_alarms = 0
-    cutoff = detector.config.threshold if threshold is None else threshold
+    cutoff = detector.default_threshold if threshold is None else threshold
     start = time.perf_counter()
     for i, record in enumerate(data.records):
         truths = data.boxes(i)

@@ -482,6 +482,11 @@ class Detector:
         """Snap small boxes with the edge head (when the weights have one)."""
         self.crop_stage = crop_stage and model.crops is not None
         """Look again at the best peaks with the crop stage (when the weights have one)."""
+        stage = model.config.crop_stage
+        alone = stage.first_stage_threshold if stage is not None and not self.crop_stage else None
+        self.default_threshold = model.config.threshold if alone is None else alone
+        """The threshold when a call gives none: the first stage's own with its crop stage
+        switched off, since a peak's confidence is not on the two stages' scale."""
         self.compiled = compiled
         self.eager = _Peaks(self.model).eval()
         """``peak_tensors`` of the folded model, eagerly: the forward every graph traces."""
@@ -510,7 +515,7 @@ class Detector:
             if img.shape != shape:
                 raise ImageError("all frames of a batch must have the same size")
         batch = torch.from_numpy(np.stack(images_rgb)).permute(0, 3, 1, 2)
-        t = self.config.threshold if threshold is None else threshold
+        t = self.default_threshold if threshold is None else threshold
         with torch.inference_mode():
             if self.crop_stage:
                 return self._looked_again(images_rgb, *self._peaks(batch), t)

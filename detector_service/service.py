@@ -45,7 +45,7 @@ class DetectorService:
             weights_sha256=weights_sha256,
             train_size=detector.config.train_size,
             stride=detector.config.stride,
-            default_threshold=detector.config.threshold,
+            default_threshold=detector.default_threshold,
             top_k=detector.config.top_k,
             edge_head=detector.refine,
             crop_stage=detector.crop_stage,

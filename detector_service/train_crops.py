@@ -231,7 +231,8 @@ def train_crops(config: TrainCropsConfig) -> dict[str, Any]:
     )
     net = CropNet(config.stage).to(memory_format=torch.channels_last)  # type: ignore[call-overload]
     history = _fit(net, windows, config)
-    model = CenterNet(one_stage.config.model_copy(update={"crop_stage": config.stage}))
+    stage = config.stage.model_copy(update={"first_stage_threshold": one_stage.config.threshold})
+    model = CenterNet(one_stage.config.model_copy(update={"crop_stage": stage}))
     model.load_state_dict(one_stage.state_dict(), strict=False)
     assert model.crops is not None
     model.crops.load_state_dict(net.state_dict())

@@ -136,6 +136,15 @@ def test_two_stages_decode_only_peaks_that_can_reach_the_threshold(tmp_path: Pat
     assert both.detect(np.zeros((120, 160, 3), np.uint8), 0.99) == []
 
 
+def test_without_the_crop_stage_the_first_stages_own_threshold_is_the_default() -> None:
+    stage = CropStageConfig(width=8, first_stage_threshold=0.4)
+    model = CenterNet(DetectorConfig(threshold=0.25, crop_stage=stage)).eval()
+    assert Detector(model).default_threshold == 0.25
+    assert Detector(model, crop_stage=False).default_threshold == 0.4
+    older = CenterNet(DetectorConfig(threshold=0.25, crop_stage=CropStageConfig(width=8)))
+    assert Detector(older.eval(), crop_stage=False).default_threshold == 0.25
+
+
 def test_the_service_uses_the_crop_stage_unless_told_not_to(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -210,6 +219,8 @@ def test_train_crops_keeps_the_first_stage_and_adds_the_second(
     for name, value in before.items():
         assert torch.equal(value, after[name]), name
     assert any(k.startswith("crops.") for k in after)
+    stage = load_weights(out).config.crop_stage
+    assert stage is not None and stage.first_stage_threshold == load_weights(first).config.threshold
     card = make_card(out, drones, "two stages")
     assert card["architecture"]["crop_stage"]["width"] == 8
     assert card["train"] == {"epochs": 1}  # the first stage's record, and the second's
