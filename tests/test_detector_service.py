@@ -210,6 +210,7 @@ def test_info_describes_model_limits_and_worker(server: LocalDetectorServer, wei
     assert info["model"]["train_size"] == [320, 240]
     assert info["model"]["default_threshold"] == 0.3
     assert info["model"]["edge_head"] is False  # these weights have none
+    assert info["model"]["crop_stage"] is False
     assert set(info["input_types"]) == {"image/png", "image/jpeg", RAW, "image/x-raw-rgb"}
     assert info["limits"] == {
         "max_body_bytes": MAX_BODY,
