@@ -9,7 +9,9 @@ multi-class machinery buy nothing. A fully-convolutional backbone down to stride
 * channels 3-4: the sub-cell offset of the centre, in cells (0..1 when trained).
 
 Decoding keeps the cells that are local maxima of the heatmap (a 3x3 max-pool is the
-whole NMS) above a threshold. Any input size works: the model pads to a multiple of
+whole NMS) above a threshold. Weights may add a second stage, ``CropNet``, that scores
+and boxes each of the best peaks again through a window of the frame
+(``detector_service.crops``). Any input size works: the model pads to a multiple of
 16 on the right and bottom and crops its output back to ``ceil(H/4) x ceil(W/4)``.
 Input is RGB, uint8 values (0..255), NCHW; normalisation happens inside the model so
 callers never have to know it.
@@ -487,6 +489,10 @@ class Detector:
         self.default_threshold = model.config.threshold if alone is None else alone
         """The threshold when a call gives none: the first stage's own with its crop stage
         switched off, since a peak's confidence is not on the two stages' scale."""
+        self.max_boxes = model.config.top_k
+        """The most boxes a frame gets: the peaks decoded, or the crop stage's windows."""
+        if self.crop_stage and stage is not None:
+            self.max_boxes = min(stage.top_k, model.config.top_k)
         self.compiled = compiled
         self.eager = _Peaks(self.model).eval()
         """``peak_tensors`` of the folded model, eagerly: the forward every graph traces."""

@@ -46,7 +46,7 @@ class DetectorService:
             train_size=detector.config.train_size,
             stride=detector.config.stride,
             default_threshold=detector.default_threshold,
-            top_k=detector.config.top_k,
+            top_k=detector.max_boxes,
             edge_head=detector.refine,
             crop_stage=detector.crop_stage,
         )

@@ -151,8 +151,10 @@ def test_the_service_uses_the_crop_stage_unless_told_not_to(
     torch.manual_seed(0)
     path = tmp_path / "both.pt"
     save_weights(path, CenterNet(DetectorConfig(crop_stage=CropStageConfig(width=8))).eval())
-    assert DetectorService.from_file(path).model_info.crop_stage is True
-    assert DetectorService.from_file(path, crop_stage=False).model_info.crop_stage is False
+    info = DetectorService.from_file(path).model_info
+    assert info.crop_stage is True and info.top_k == 5  # the crop stage's windows
+    off = DetectorService.from_file(path, crop_stage=False).model_info
+    assert off.crop_stage is False and off.top_k == 10  # the first stage's peaks
     one = tmp_path / "one.pt"
     save_weights(one, CenterNet().eval())
     assert DetectorService.from_file(one).model_info.crop_stage is False  # none to use
