@@ -111,10 +111,11 @@ def peak_windows(
     """The windows of every frame's best peaks, and ``jitter_windows`` per drone around
     its label, of the whole split.
 
-    Frames go through the detector 16 of one size at a time (twice the frames a
-    second of one at a time here). The windows are written into one array sized for
-    the most there can be: a million small arrays kept while the network's large
-    buffers come and go fragment the heap, which was measured to grow by gigabytes.
+    Frames go through the detector 16 of one size at a time: the card's 15 000 train
+    frames took 3.2 min so on two threads, against 8.5 min in two processes of one
+    thread each taking a frame at a time. The windows are written into one array sized
+    for the most there can be: a hundred thousand small arrays kept while the network's
+    large buffers come and go fragment the heap (a process grew to 17 GB so).
     """
     per_frame = stage.top_k + jitter_windows
     win = stage.window
