@@ -17,6 +17,7 @@ in window pixels from the window's centre.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import cv2
@@ -33,6 +34,13 @@ class CropStageConfig(BaseModel):
 
     width: PositiveInt = Field(24, description="channels at full window resolution (2x, 64 below)")
     window: int = Field(32, ge=8, multiple_of=4, description="side of a window's own pixels")
+    downsamples: int = Field(
+        2,
+        ge=2,
+        le=3,
+        description="stride-2 convs before the fully connected layer: 3 flattens a map a "
+        "quarter the size, for a layer a quarter the parameters",
+    )
     side_scale: float = Field(
         3.0, gt=1.0, description="a window's side in frame pixels, over the peak box's longer side"
     )
@@ -51,6 +59,10 @@ class CropStageConfig(BaseModel):
     def _sides_ordered(self) -> CropStageConfig:
         if self.min_side > self.max_side:
             raise ValueError(f"min_side {self.min_side} is over max_side {self.max_side}")
+        if self.window % 2**self.downsamples:
+            raise ValueError(
+                f"window {self.window} does not halve {self.downsamples} times to whole pixels"
+            )
         return self
 
 
@@ -78,22 +90,22 @@ def crop_windows(
     """``(K, window, window, 3)`` uint8: the frame resampled over each window.
 
     Bilinear, with the frame's edge pixels repeated beyond it; a window over twice
-    ``window`` on a side is taken from the frame shrunk by pixel areas first, since
-    bilinear sampling alone would alias its fine texture into noise.
+    ``window`` on a side is taken from its region of the frame shrunk by pixel areas
+    first, since bilinear sampling alone would alias its fine texture into noise.
     """
     out = np.empty((len(centres), window, window, 3), dtype=np.uint8)
     for k, ((cx, cy), side) in enumerate(zip(centres.tolist(), sides.tolist(), strict=True)):
-        source, shrink = image, 1.0
+        source, x0, y0, fx, fy = image, 0, 0, 1.0, 1.0
         if side > 2 * window:
-            shrink = 2 * window / side
-            source = cv2.resize(image, None, fx=shrink, fy=shrink, interpolation=cv2.INTER_AREA)
-        scale = window / side / shrink  # window pixels per source pixel
-        # Window pixel u's centre (u + 0.5) is source edge coordinate cx*shrink +
-        # (u + 0.5 - window/2) / scale, and OpenCV puts pixel centres on integers.
+            source, x0, y0, fx, fy = _shrunk_region(image, cx, cy, side, 2 * window / side)
+        step = side / window  # frame pixels per window pixel
+        # Window pixel u's centre (u + 0.5) lies at frame coordinate cx + (u + 0.5 -
+        # window / 2) * step, which is (x - x0) * fx in the source, whose pixel
+        # centres OpenCV puts on whole numbers: the map from window to source.
         matrix = np.array(
             [
-                [scale, 0.0, scale * (0.5 - cx * shrink) + window / 2 - 0.5],
-                [0.0, scale, scale * (0.5 - cy * shrink) + window / 2 - 0.5],
+                [step * fx, 0.0, (cx - x0 + (0.5 - window / 2) * step) * fx - 0.5],
+                [0.0, step * fy, (cy - y0 + (0.5 - window / 2) * step) * fy - 0.5],
             ],
             dtype=np.float64,
         )
@@ -102,10 +114,31 @@ def crop_windows(
             matrix,
             (window, window),
             dst=out[k],
-            flags=cv2.INTER_LINEAR,
+            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
             borderMode=cv2.BORDER_REPLICATE,
         )
     return out
+
+
+def _shrunk_region(
+    image: np.ndarray, cx: float, cy: float, side: float, shrink: float
+) -> tuple[np.ndarray, int, int, float, float]:
+    """The frame's pixels under a window, and two shrunk pixels beyond it, shrunk by
+    ``shrink`` by pixel areas: ``(pixels, x0, y0, fx, fy)``, the region's first frame
+    pixel and the scales its whole-pixel size gives.
+
+    Only the region: shrinking the whole 640x480 frame for each window took 1.9 ms, a
+    hundred and fifty times the bilinear resampling that follows it.
+    """
+    height, width = image.shape[:2]
+    reach = side / 2 + 2 / shrink
+    x0 = min(max(0, math.floor(cx - reach)), width - 1)
+    y0 = min(max(0, math.floor(cy - reach)), height - 1)
+    x1 = max(min(width, math.ceil(cx + reach)), x0 + 1)
+    y1 = max(min(height, math.ceil(cy + reach)), y0 + 1)
+    size = (max(1, round((x1 - x0) * shrink)), max(1, round((y1 - y0) * shrink)))
+    pixels = cv2.resize(image[y0:y1, x0:x1], size, interpolation=cv2.INTER_AREA)
+    return pixels, x0, y0, size[0] / (x1 - x0), size[1] / (y1 - y0)
 
 
 def window_targets(

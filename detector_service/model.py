@@ -175,21 +175,25 @@ class CropNet(nn.Module):
     """The crop stage: for each window, the logit of "a drone is centred here" and its
     box (window pixels from the window's centre; ``detector_service.crops``).
 
-    Full resolution first, where a drone of a few pixels has its edges, then two
-    stride-2 steps and a fully connected layer: a box is a position, so the map is
-    flattened rather than pooled. The window's scale (its log) goes in
-    beside it, since the same window pixels mean a different blur and noise per scale.
+    Full resolution first, where a drone of a few pixels has its edges, then two or
+    three stride-2 steps (``downsamples``) and a fully connected layer: a box is a
+    position, so the map is flattened rather than pooled. The window's scale (its log)
+    goes in beside it, since the same window pixels mean a different blur and noise per
+    scale.
     """
 
     def __init__(self, config: CropStageConfig) -> None:
         super().__init__()
         w, win = config.width, config.window
-        self.body = nn.Sequential(
+        layers = [
             _conv(3, w), _conv(w, w), _conv(w, 2 * w, 2), _conv(2 * w, 2 * w),
             _conv(2 * w, 64, 2), _conv(64, 64),
-        )  # fmt: skip
+        ]  # fmt: skip
+        layers += [_conv(64, 64, 2) for _ in range(config.downsamples - 2)]
+        self.body = nn.Sequential(*layers)
+        grid = win // 2**config.downsamples
         self.head = nn.Sequential(
-            nn.Linear(64 * (win // 4) ** 2 + 1, 128), nn.ReLU(inplace=True), nn.Linear(128, 5)
+            nn.Linear(64 * grid**2 + 1, 128), nn.ReLU(inplace=True), nn.Linear(128, 5)
         )
 
     def forward(self, windows: torch.Tensor, log_scales: torch.Tensor) -> torch.Tensor:

@@ -332,6 +332,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=d.seed)
     parser.add_argument("--threads", type=int, default=d.threads)
     parser.add_argument("--width", type=int, default=d.stage.width, help="crop-stage channels")
+    parser.add_argument(
+        "--downsamples",
+        type=int,
+        choices=[2, 3],
+        default=d.stage.downsamples,
+        help="stride-2 convs before the crop stage's fully connected layer",
+    )
     parser.add_argument("--jitter-windows", type=int, default=d.jitter_windows)
     parser.add_argument("--precision", choices=["fp32", "bf16"], default=d.precision)
     parser.add_argument("--max-steps", type=int, default=None)
@@ -342,7 +349,7 @@ def run(args: argparse.Namespace) -> int:
         data=args.data,
         weights=args.weights,
         out=args.out,
-        stage=CropStageConfig(width=args.width),
+        stage=CropStageConfig(width=args.width, downsamples=args.downsamples),
         epochs=args.epochs,
         batch=args.batch,
         lr=args.lr,

@@ -65,11 +65,45 @@ def test_a_window_shows_the_box_where_its_targets_say(side: float) -> None:
     np.testing.assert_allclose(back, box, atol=1e-4)
 
 
-def test_a_window_over_the_frame_edge_repeats_the_edge_pixels() -> None:
-    frame = _frame_with_square(0, 0, 4, 120)  # a bright left edge
-    window = crop_windows(frame, np.array([[2.0, 60.0]]), np.array([32.0]), 32)[0]
-    assert (window[:, :14, 0] > 200).all()  # beyond the frame: the edge column again
-    assert (window[:, 20:, 0] < 40).all()
+@pytest.mark.parametrize(
+    ("side", "centre"), [(100.0, (161.0, 119.0)), (200.0, (150.0, 110.0)), (256.0, (40.0, 200.0))]
+)
+def test_a_shrunk_window_shows_the_box_where_its_targets_say(
+    side: float, centre: tuple[float, float]
+) -> None:
+    """Windows over twice their own pixels a side come from their region of the frame
+    shrunk first: the region's offset and whole-pixel scales must land the box where
+    the targets put it, at any place in the frame."""
+    cx, cy = centre
+    half_w, half_h = round(side / 8), round(side / 12)
+    x0, y0, x1, y1 = int(cx) - half_w, int(cy) - half_h, int(cx) + half_w, int(cy) + half_h
+    frame = np.full((240, 320, 3), 20, dtype=np.uint8)
+    frame[y0:y1, x0:x1] = 240
+    centres = np.array([centre], dtype=np.float32)
+    sides = np.array([side], dtype=np.float32)
+    window = crop_windows(frame, centres, sides, 32)[0]
+    positive, target = window_targets([(x0, y0, x1, y1)], centres, sides, 32)
+    assert positive[0]
+    x_lo, y_lo, x_hi, y_hi = target[0] + 16.0
+    bright = window[..., 0] > 130
+    cols, rows = np.flatnonzero(bright.any(axis=0)), np.flatnonzero(bright.any(axis=1))
+    assert x_lo - 1.0 <= cols[0] + 0.5 <= x_lo + 1.0
+    assert x_hi - 1.0 <= cols[-1] + 0.5 <= x_hi + 1.0
+    assert y_lo - 1.0 <= rows[0] + 0.5 <= y_lo + 1.0
+    assert y_hi - 1.0 <= rows[-1] + 0.5 <= y_hi + 1.0
+
+
+@pytest.mark.parametrize(("side", "bright_to", "dark_from"), [(32.0, 14, 20), (200.0, 18, 21)])
+def test_a_window_over_the_frame_edge_repeats_the_edge_pixels(
+    side: float, bright_to: int, dark_from: int
+) -> None:
+    frame = np.full((240, 320, 3), 20, dtype=np.uint8)
+    frame[:, : int(side / 8)] = 240  # a bright left edge an eighth of the window wide
+    centre = np.array([[side / 16, 120.0]])
+    window = crop_windows(frame, centre, np.array([side]), 32)[0]
+    # beyond the frame, the band's edge column repeated
+    assert (window[:, :bright_to, 0] > 200).all()
+    assert (window[:, dark_from:, 0] < 40).all()
 
 
 def test_targets_mark_the_windows_centred_near_a_drone() -> None:
@@ -92,17 +126,23 @@ def test_window_sides_follow_the_peak_and_stay_in_bounds() -> None:
     assert log_scales(np.array([32.0, 64.0]), 32).tolist() == pytest.approx([0.0, np.log(2.0)])
     with pytest.raises(ValidationError, match="min_side"):
         CropStageConfig(min_side=300.0)
+    with pytest.raises(ValidationError, match="halve 3 times"):
+        CropStageConfig(window=36, downsamples=3)
     with pytest.raises(ValidationError, match="not both"):
         DetectorConfig(refine_channels=8, crop_stage=CropStageConfig())
 
 
-def test_the_crop_net_gives_a_logit_and_a_box_per_window_and_folds() -> None:
+@pytest.mark.parametrize("downsamples", [2, 3])
+def test_the_crop_net_gives_a_logit_and_a_box_per_window_and_folds(downsamples: int) -> None:
     torch.manual_seed(0)
-    net = CropNet(CropStageConfig(width=8)).eval()
+    stage = CropStageConfig(width=8, downsamples=downsamples)
+    net = CropNet(stage).eval()
     windows = torch.randint(0, 256, (3, 3, 32, 32), dtype=torch.uint8)
     out = net(windows, torch.zeros(3))
     assert out.shape == (3, 5)
-    model = CenterNet(DetectorConfig(crop_stage=CropStageConfig(width=8))).eval()
+    # the fully connected layer takes the flattened map: 8x8 or 4x4 of 64 channels
+    assert net.head[0].in_features == 64 * (32 // 2**downsamples) ** 2 + 1
+    model = CenterNet(DetectorConfig(crop_stage=stage)).eval()
     folded = fold_batchnorm(model)
     assert folded.crops is not None and model.crops is not None
     with torch.no_grad():
