@@ -157,9 +157,8 @@ def test_card_command_repeats_the_recorded_training(card: dict) -> None:
 
 def test_card_command_repeats_the_recorded_crop_stage(card: dict) -> None:
     """The card's ``train-crops`` command, parsed as the CLI parses it, gives the options
-    the weights file recorded when the crop stage was trained (the shipped one read its
-    frames from data/dtrain, the card's train split rendered apart, and the first stage
-    from the shipped file it now replaces, so paths are not compared)."""
+    the weights file recorded when the crop stage was trained (the shipped one was
+    written to a scratch file and copied in, so paths are not compared)."""
     prefix = "chaser detector train-crops "
     (command,) = [c for c in card["command"].split(" && ") if c.startswith(prefix)]
     parser = argparse.ArgumentParser()
@@ -168,9 +167,10 @@ def test_card_command_repeats_the_recorded_crop_stage(card: dict) -> None:
     recorded = card["crops"]["config"]
     for option in ("epochs", "batch", "lr", "seed", "threads", "jitter_windows", "precision"):
         assert args[option] == recorded[option], option
-    assert (
-        args["width"] == recorded["stage"]["width"] == card["architecture"]["crop_stage"]["width"]
-    )
+    for option in ("width", "downsamples"):
+        assert (
+            args[option] == recorded["stage"][option] == card["architecture"]["crop_stage"][option]
+        ), option
     assert str(args["out"]) == f"detector_service/weights/{DEFAULT_WEIGHTS.name}"
 
 
