@@ -42,28 +42,30 @@ CARD_MARGIN = 0.10
 come from a hundred-odd episodes, three or four frames each, and frames of one episode are
 alike, so their rate's standard error is nearer 3 points than the 2 of independent
 frames. It read 6.6, 7.2 and 7.8 points under the card for the three weights shipped
-before the present first stage, 4.5 for that first stage alone, and 0.4 over it for
-the shipped weights, both stages (drawn with their card's config, which puts the
-intruder below the chaser in three episodes of ten)."""
+before the present first stage, 4.5 for that first stage alone, 0.4 over it for the
+crop stage shipped before and 0.6 under it for the shipped weights, both stages (drawn
+with their card's config, which puts the intruder below the chaser in three episodes of
+ten)."""
 DETECTION_RATE_FLOOR = 0.7
 """Of the held-out frames (3-30 m, boxes 2-10 px tall, labelled with the drone's own
-pixels, textured ground in half of them): the card says 87.8 % and these frames 88.2 %
+pixels, textured ground in half of them): the card says 88.2 % and these frames 87.6 %
 (the first stage alone 80.1 and 75.6 %), below the issue's 99.5 % target, which these
 weights miss; the README says why."""
 CHASE_FLOORS = {"plain": (140, 0.7), "textured": (120, 0.65)}
 """Frames of a real 150-step chase at 320x240 that the PID, steered by the detector,
 keeps in view, and the share of them the detector's box matches, against the oracle's
-hull boxes (boxes ~5 px tall). Measured on seed 11: 147 and 91 % over plain scenery,
-146 and 90 % over textured scenery (the first stage alone: 149 and 80 %, 147 and 80 %;
+hull boxes (boxes ~5 px tall). Measured on seed 11: 148 and 90 % over plain scenery,
+145 and 84 % over textured scenery (the crop stage shipped before: 147 and 91 %, 146 and
+90 %; the first stage alone: 149 and 80 %, 147 and 80 %;
 80-85 % and 75-88 % on seeds 11-13; with the 30-epoch weights, at seed 12, the PID kept
 the drone in view in 95 frames)."""
 TRACK_THRESHOLD = 0.7
 """The link's threshold in the track's test: the shipped weights box every frame of
-that chase (seed 11, plain) above their own 0.255 (its lowest confidence 0.51, a
-quarter of its frames under 0.72), so only a higher one lets the track take weak
+that chase (seed 11, plain) above their own 0.255 (its lowest confidence 0.27, a
+quarter of its frames under 0.69), so only a higher one lets the track take weak
 boxes there."""
 WEAK_FRAMES_FLOOR = 5
-"""Frames of that chase boxed from the track under ``TRACK_THRESHOLD``: measured 13,
+"""Frames of that chase boxed from the track under ``TRACK_THRESHOLD``: measured 12,
 so a track that never took a weak box fails."""
 
 
@@ -83,7 +85,7 @@ def fresh_frames(tmp_path_factory: pytest.TempPathFactory, card: dict) -> Path:
 
 
 def test_shipped_weights_are_small_and_match_their_card(card: dict) -> None:
-    # "A few MB at most" (issue 3): 3.2 MB with the crop stage, 710 KB without.
+    # "A few MB at most" (issue 3): 1.8 MB with the crop stage, 710 KB without.
     assert DEFAULT_WEIGHTS.stat().st_size < 4 << 20
     model = load_weights(DEFAULT_WEIGHTS)
     assert count_parameters(model) == card["parameters"]
@@ -181,7 +183,7 @@ def test_detection_rate_on_fresh_frames(fresh_frames: Path, card: dict) -> None:
     assert report["detection_rate"] >= card["test"]["detection_rate"] - CARD_MARGIN, report
     # The card's false-alarm rate on its calibration frames, plus three binomial standard
     # errors of a rate over this draw's few empty frames (44 for the shipped weights, which
-    # box 4 of them: a rate of 5 % gives 2.2 +- 1.4 such frames).
+    # box 5 of them: a rate of 5 % gives 2.2 +- 1.4 such frames).
     expected, empty = card["threshold_rule"]["false_alarm_rate"], report["negative_frames"]
     assert empty >= 20, report
     limit = expected + 3.0 * math.sqrt(expected * (1.0 - expected) / empty)
