@@ -127,8 +127,8 @@ def _shrunk_region(
     ``shrink`` by pixel areas: ``(pixels, x0, y0, fx, fy)``, the region's first frame
     pixel and the scales its whole-pixel size gives.
 
-    Only the region: shrinking the whole 640x480 frame for each window took 1.9 ms, a
-    hundred and fifty times the bilinear resampling that follows it.
+    Only the region: shrinking the whole 640x480 frame took 0.6-0.7 ms a window, ten to
+    twenty times the region's (docs/detector-experiments.md).
     """
     height, width = image.shape[:2]
     reach = side / 2 + 2 / shrink
