@@ -78,6 +78,16 @@ def window_sides(config: CropStageConfig, sizes: np.ndarray) -> np.ndarray:
     return np.clip(sides, config.min_side, config.max_side).astype(np.float32)
 
 
+def peak_windows_geometry(
+    config: CropStageConfig, boxes: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The centres ``(K, 2)`` and sides ``(K,)`` of the windows over peaks whose boxes
+    are ``boxes`` ``(K, 4)``: one place for training and inference, so the crop stage is
+    shown the windows it learnt on."""
+    centres = (boxes[:, :2] + boxes[:, 2:]) / 2.0
+    return centres, window_sides(config, np.max(boxes[:, 2:] - boxes[:, :2], axis=1))
+
+
 def log_scales(sides: np.ndarray, window: int) -> np.ndarray:
     """What the crop stage is told of each window's scale: the log of frame pixels per
     window pixel (0 at full resolution, negative where a window is finer than the frame)."""

@@ -38,7 +38,7 @@ from detector_service.crops import (
     boxes_from_window,
     crop_windows,
     log_scales,
-    window_sides,
+    peak_windows_geometry,
 )
 from detector_service.refine import box_from_logits, crop_window, window_origin
 
@@ -591,9 +591,7 @@ class Detector:
         windows: list[np.ndarray] = []
         for n, image in enumerate(images_rgb):
             keep = np.flatnonzero(first[n, : stage.top_k] >= threshold * threshold)
-            box = peak_boxes[n, keep]
-            centre = (box[:, :2] + box[:, 2:]) / 2.0
-            side = window_sides(stage, np.max(box[:, 2:] - box[:, :2], axis=1))
+            centre, side = peak_windows_geometry(stage, peak_boxes[n, keep])
             owners.append(np.full(len(keep), n))
             kept_scores.append(first[n, keep])
             centres.append(centre)

@@ -31,6 +31,7 @@ from detector_service.crops import (
     CropStageConfig,
     crop_windows,
     log_scales,
+    peak_windows_geometry,
     window_sides,
     window_targets,
 )
@@ -149,9 +150,7 @@ def peak_windows(
                 boxes = data.boxes(i)
                 peaks = np.array([d.box() for d in found[: stage.top_k]], dtype=np.float32)
                 if len(peaks):
-                    centres = (peaks[:, :2] + peaks[:, 2:]) / 2.0
-                    sizes = np.max(peaks[:, 2:] - peaks[:, :2], axis=1)
-                    add(image, boxes, centres, window_sides(stage, sizes))
+                    add(image, boxes, *peak_windows_geometry(stage, peaks))
                     from_peaks += len(peaks)
                 if boxes and jitter_windows:
                     add(image, boxes, *_jittered(boxes[0], stage, jitter_windows, rng))
