@@ -493,10 +493,9 @@ class Detector:
         self.default_threshold = model.config.threshold if alone is None else alone
         """The threshold when a call gives none: the first stage's own with its crop stage
         switched off, since a peak's confidence is not on the two stages' scale."""
-        self.max_boxes = model.config.top_k
+        windows = stage.top_k if stage is not None and self.crop_stage else model.config.top_k
+        self.max_boxes = min(windows, model.config.top_k)
         """The most boxes a frame gets: the peaks decoded, or the crop stage's windows."""
-        if self.crop_stage and stage is not None:
-            self.max_boxes = min(stage.top_k, model.config.top_k)
         self.compiled = compiled
         self.eager = _Peaks(self.model).eval()
         """``peak_tensors`` of the folded model, eagerly: the forward every graph traces."""
