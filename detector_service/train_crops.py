@@ -338,6 +338,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=d.stage.downsamples,
         help="stride-2 convs before the crop stage's fully connected layer",
     )
+    parser.add_argument(
+        "--top-k",
+        type=int,
+        default=d.stage.top_k,
+        help="most peaks of a frame looked at again, in training and at inference",
+    )
     parser.add_argument("--jitter-windows", type=int, default=d.jitter_windows)
     parser.add_argument("--precision", choices=["fp32", "bf16"], default=d.precision)
     parser.add_argument("--max-steps", type=int, default=None)
@@ -348,7 +354,7 @@ def run(args: argparse.Namespace) -> int:
         data=args.data,
         weights=args.weights,
         out=args.out,
-        stage=CropStageConfig(width=args.width, downsamples=args.downsamples),
+        stage=CropStageConfig(width=args.width, downsamples=args.downsamples, top_k=args.top_k),
         epochs=args.epochs,
         batch=args.batch,
         lr=args.lr,
