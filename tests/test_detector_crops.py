@@ -9,6 +9,7 @@ import pytest
 import torch
 from pydantic import ValidationError
 
+import detector_service.train_crops as train_crops_module
 from detector_service.card import make_card
 from detector_service.crops import (
     NEAR_MARGIN_PX,
@@ -269,3 +270,23 @@ def test_train_crops_keeps_the_first_stage_and_adds_the_second(
     assert card["crops"]["run"]["steps"] == summary["steps"] == 30 * (summary["windows"] // 16)
     with pytest.raises(DetectorError, match="one-stage"):
         train_crops(config.model_copy(update={"weights": out, "out": tmp_path / "x.pt"}))
+
+
+def test_train_crops_cli_passes_the_stage_options(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The crop stage's options on the command line reach the config it trains with
+    (the card test compares the shipped command with the record, but at the defaults)."""
+    seen: list[TrainCropsConfig] = []
+
+    def record(config: TrainCropsConfig) -> dict[str, int]:
+        seen.append(config)
+        return {}
+
+    monkeypatch.setattr(train_crops_module, "train_crops", record)
+    argv = ["--data", str(tmp_path), "--weights", "one.pt", "--out", "both.pt"]
+    options = ["--width", "8", "--downsamples", "3", "--top-k", "7", "--jitter-windows", "3"]
+    assert train_crops_module.main(argv + options) == 0
+    (config,) = seen
+    assert (config.stage.width, config.stage.downsamples, config.stage.top_k) == (8, 3, 7)
+    assert config.jitter_windows == 3
