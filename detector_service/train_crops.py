@@ -211,6 +211,11 @@ def train_crops(config: TrainCropsConfig) -> dict[str, Any]:
     one_stage = load_weights(config.weights)
     if one_stage.config.crop_stage is not None or one_stage.refine is not None:
         raise DetectorError(f"{config.weights}: not one-stage weights (they have a second head)")
+    if config.stage.top_k > one_stage.config.top_k:
+        raise DetectorError(
+            f"stage.top_k {config.stage.top_k}: the one-stage weights decode only "
+            f"{one_stage.config.top_k} peaks a frame"
+        )
     data = YoloDataset(config.data, "train")
     if len(data) == 0:
         raise DatasetError(f"{config.data}: the train split is empty")
@@ -349,8 +354,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-steps", type=int, default=None)
 
 
-def run(args: argparse.Namespace) -> int:
-    config = TrainCropsConfig(
+def _config_of(args: argparse.Namespace) -> TrainCropsConfig:
+    return TrainCropsConfig(
         data=args.data,
         weights=args.weights,
         out=args.out,
@@ -364,6 +369,14 @@ def run(args: argparse.Namespace) -> int:
         precision=args.precision,
         max_steps=args.max_steps,
     )
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        config = _config_of(args)
+    except ValueError as exc:  # pydantic's ValidationError among them
+        print(f"chaser detector train-crops: {exc}", file=sys.stderr)
+        return 2
     print(json.dumps(train_crops(config), indent=2))
     return 0
 

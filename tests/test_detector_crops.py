@@ -270,6 +270,9 @@ def test_train_crops_keeps_the_first_stage_and_adds_the_second(
     assert card["crops"]["run"]["steps"] == summary["steps"] == 30 * (summary["windows"] // 16)
     with pytest.raises(DetectorError, match="one-stage"):
         train_crops(config.model_copy(update={"weights": out, "out": tmp_path / "x.pt"}))
+    more_peaks = config.stage.model_copy(update={"top_k": 11})  # the first stage decodes 10
+    with pytest.raises(DetectorError, match=r"stage\.top_k 11"):
+        train_crops(config.model_copy(update={"stage": more_peaks, "out": tmp_path / "y.pt"}))
 
 
 def test_train_crops_cli_passes_the_stage_options(
@@ -290,3 +293,11 @@ def test_train_crops_cli_passes_the_stage_options(
     (config,) = seen
     assert (config.stage.width, config.stage.downsamples, config.stage.top_k) == (8, 3, 7)
     assert config.jitter_windows == 3
+
+
+def test_train_crops_cli_refuses_a_bad_option_by_name(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    argv = ["--data", str(tmp_path), "--weights", "one.pt", "--out", "both.pt", "--top-k", "0"]
+    assert train_crops_module.main(argv) == 2
+    assert "top_k" in capsys.readouterr().err
