@@ -11,6 +11,9 @@ Prints one JSON object:
 * ``compiled_against_eager``: the same weights with and without the compiled graphs
   (``detector_service.model.compile_for_inference``) at 160x120, in alternating
   rounds: what compiling saves per frame;
+* ``bf16_against_fp32``: the same weights with the convolutions in bfloat16 and in
+  float32 (``Detector(precision=)``) at 160x120, in alternating rounds: what the
+  CPU's native bfloat16 saves per frame (null, with the reason, on a CPU without it);
 * ``against`` (with ``--against FILE``): a second weights file beside the first at
   160x120, in alternating rounds: what another architecture costs per frame;
 * ``render_mask``: the detector mode's render (RGB and segmentation mask, the drone's
@@ -51,6 +54,7 @@ import numpy as np
 import torch
 
 from detector_service.client import DetectorClient
+from detector_service.cpu import native_bf16
 from detector_service.local_server import LocalDetectorServer
 from detector_service.model import CenterNet, Detector, load_weights, save_weights
 from detector_service.settings import DEFAULT_WEIGHTS
@@ -329,6 +333,17 @@ def main() -> None:
         compiled = side_by_side(
             {"compiled": detector, "eager": Detector(model, compiled=False)}, args.budget
         )
+        precisions = (
+            side_by_side(
+                {
+                    "fp32": Detector(model, precision="fp32"),
+                    "bf16": Detector(model, precision="bf16"),
+                },
+                args.budget,
+            )
+            if native_bf16()
+            else {"skipped": "this CPU has no native bfloat16 (avx512_bf16 or amx_bf16)"}
+        )
         compared = (
             side_by_side(
                 {"weights": detector, "against": Detector(load_weights(args.against))},
@@ -363,9 +378,11 @@ def main() -> None:
         },
         "weights": source,
         "parameters": detector.parameters,
+        "inference_precision": detector.precision,
         "in_process_per_frame": local,
         "with_a_drone": drone,
         "compiled_against_eager": compiled,
+        "bf16_against_fp32": precisions,
         "http": http,
         "ratios": ratios,
         "target_160x120_ms": TARGET_160_MS,

@@ -7,7 +7,10 @@ without an intruder) on the dataset's calibration split, thousands of empty fram
 for a dataset without one, and writes it into ``W``, evaluates the
 weights on the dataset's held-out test split (and again without the edge head, if
 the weights have one), times one forward pass per resolution on one thread on a test
-frame holding a drone, and writes ``W`` with a ``.json`` suffix. The card also holds the
+frame holding a drone, and writes ``W`` with a ``.json`` suffix. All of that runs in
+float32, the arithmetic every CPU computes alike; where this CPU has native bfloat16,
+the card also scores the test split and times the passes in it (``test_bf16``,
+``latency_ms_one_thread_bf16``), as ``auto`` serves there. The card also holds the
 ``oracle_noise`` measured from those errors (edge jitter, miss rate by distance), the
 numbers that let a policy trained on the fast oracle meet a detector's errors:
 ``detector_noise()`` reads them back for ``chaser train --oracle-noise detector``.
@@ -26,6 +29,7 @@ from typing import Any, TypedDict
 import numpy as np
 import torch
 
+from detector_service.cpu import native_bf16
 from detector_service.data import YoloDataset, read_meta
 from detector_service.dataset import CONFIG_FILE, DIGESTS_FILE, DatasetConfig
 from detector_service.evaluation import DISTANCE_BUCKETS, IOU_HIT, evaluate, iou
@@ -89,7 +93,7 @@ def threshold_sweep(
     The most confident box does not depend on the threshold, only whether it passes;
     so one decode at the lowest threshold tells every row.
     """
-    detector = Detector(load_weights(weights))
+    detector = Detector(load_weights(weights), precision="fp32")
     split_data = YoloDataset(data, split)
     lowest = min(thresholds)
     hits: list[tuple[float, bool]] = []  # (top confidence, top box hits), visible frames
@@ -196,7 +200,7 @@ def make_card(
     alarms = next(row["false_alarm_rate"] for row in rule_sweep if row["threshold"] == chosen)
     model = load_weights(weights)
     extra = weights_extra(weights)
-    evaluation = evaluate(weights, data, "test")
+    evaluation = evaluate(weights, data, "test", precision="fp32")
     frames = drone_frames(data)
     return {
         "weights": weights.name,
@@ -221,9 +225,11 @@ def make_card(
         },
         "threshold_sweep_val": sweep,
         **({"threshold_sweep_calib": rule_sweep} if rule_split == "calib" else {}),
+        "inference_precision": "fp32",
         "test": evaluation,
         **_without_second_stage(weights, data, model, frames),
-        "latency_ms_one_thread": latency_ms(Detector(model), frames=frames),
+        "latency_ms_one_thread": latency_ms(Detector(model, precision="fp32"), frames=frames),
+        **_in_bf16(weights, data, model, frames),
         "oracle_noise": oracle_noise(evaluation).model_dump(mode="json"),
     }
 
@@ -259,19 +265,40 @@ def _without_second_stage(
     when the weights have one: what ``chaser detector serve --no-edge-head`` or
     ``--no-crop-stage`` trades for its lower latency (at the weights' threshold)."""
     if model.refine is not None:
-        name, evaluation = "edge_head", evaluate(weights, data, "test", edge_head=False)
-        detector = Detector(model, refine=False)
+        name = "edge_head"
+        evaluation = evaluate(weights, data, "test", edge_head=False, precision="fp32")
+        detector = Detector(model, refine=False, precision="fp32")
     elif model.crops is not None:
-        name, evaluation = "crop_stage", evaluate(weights, data, "test", crop_stage=False)
-        detector = Detector(model, crop_stage=False)
+        name = "crop_stage"
+        evaluation = evaluate(weights, data, "test", crop_stage=False, precision="fp32")
+        detector = Detector(model, crop_stage=False, precision="fp32")
     else:
         return {}
-    keep = ("detection_rate", "mean_iou", "precision", "recall", "edge_jitter", "misses")
     return {
-        f"test_without_{name}": {k: evaluation[k] for k in keep}
-        | {"by_resolution": evaluation["by_resolution"]},
+        f"test_without_{name}": _headline(evaluation),
         f"latency_ms_one_thread_without_{name}": latency_ms(detector, frames=frames),
     }
+
+
+def _in_bf16(
+    weights: Path, data: Path, model: CenterNet, frames: dict[tuple[int, int], np.ndarray]
+) -> dict[str, Any]:
+    """The test split and the latency with the convolutions in bfloat16, at the same
+    threshold: what ``auto`` serves on this CPU. Only where bfloat16 is native: emulated,
+    it would take several times float32's time and say nothing of what is served."""
+    if not native_bf16():
+        return {"test_bf16": None, "latency_ms_one_thread_bf16": None}
+    evaluation = evaluate(weights, data, "test", precision="bf16")
+    return {
+        "test_bf16": _headline(evaluation),
+        "latency_ms_one_thread_bf16": latency_ms(Detector(model, precision="bf16"), frames=frames),
+    }
+
+
+def _headline(evaluation: dict[str, Any]) -> dict[str, Any]:
+    """What a card keeps of an evaluation beside its main one."""
+    keep = ("detection_rate", "mean_iou", "precision", "recall", "edge_jitter", "misses")
+    return {k: evaluation[k] for k in keep} | {"by_resolution": evaluation["by_resolution"]}
 
 
 def detector_noise(path: Path = SHIPPED_CARD) -> OracleNoise:

@@ -94,6 +94,12 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
         help="the first stage's peaks alone, not looked at again "
         "(CHASER_DETECTOR_CROP_STAGE=false)",
     )
+    serve.add_argument(
+        "--precision",
+        choices=("auto", "fp32", "bf16"),
+        help="the convolutions' arithmetic (default auto: bf16 where the CPU has it "
+        "natively, else fp32; CHASER_DETECTOR_PRECISION)",
+    )
     serve.set_defaults(func=_serve)
 
     openapi = sub.add_parser("openapi", help="print the service's OpenAPI document")
@@ -151,6 +157,7 @@ def _serve(args: argparse.Namespace) -> int:
         "access_log": args.access_log,
         "edge_head": args.edge_head,
         "crop_stage": args.crop_stage,
+        "precision": args.precision,
     }
     try:
         settings = DetectorServerSettings.from_env(

@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from detector_service.cpu import InferencePrecision
 from detector_service.data import YoloDataset
 from detector_service.model import Detection, Detector, DetectorError, load_weights
 from detector_service.refine import Box
@@ -208,10 +209,12 @@ def evaluate(
     threads: int | None = None,
     edge_head: bool = True,
     crop_stage: bool = True,
+    precision: InferencePrecision = "auto",
 ) -> dict[str, Any]:
     """Precision, recall, mean IoU and detection rate on one split, with breakdowns
     (the boxes snapped by the weights' edge head unless ``edge_head`` is False, and
-    looked at again by their crop stage unless ``crop_stage`` is False).
+    looked at again by their crop stage unless ``crop_stage`` is False), in
+    ``precision``'s arithmetic (``Detector``; ``inference_precision`` says which ran).
 
     * precision / recall: every detection above the threshold, greedily matched at
       IoU >= 0.5 (a split with no detections has precision ``None``);
@@ -237,7 +240,9 @@ def evaluate(
         torch.set_num_threads(threads)
     root = Path(dataset_dir)
     data = YoloDataset(root, split)
-    detector = Detector(load_weights(weights), refine=edge_head, crop_stage=crop_stage)
+    detector = Detector(
+        load_weights(weights), refine=edge_head, crop_stage=crop_stage, precision=precision
+    )
     overall = _Tally()
     by_distance = {name: _Tally() for name, _, _ in DISTANCE_BUCKETS}
     by_box_size = {name: _Tally() for name, _, _ in SIZE_BUCKETS}
@@ -299,6 +304,7 @@ def evaluate(
             "by_resolution": {k: v.result() for k, v in sorted(hull_by_resolution.items())},
         },
         "ms_per_frame": round(1000 * seconds / max(len(data), 1), 3),
+        "inference_precision": detector.precision,
     }
 
 
@@ -325,6 +331,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_false",
         help="score the first stage's peaks alone",
     )
+    parser.add_argument(
+        "--precision",
+        choices=("auto", "fp32", "bf16"),
+        default="auto",
+        help="the convolutions' arithmetic (default auto: bf16 where the CPU has it natively)",
+    )
     parser.add_argument("--out", type=Path, default=None, help="also write the JSON here")
 
 
@@ -344,6 +356,7 @@ def run(args: argparse.Namespace) -> int:
                 args.threads,
                 args.edge_head,
                 args.crop_stage,
+                args.precision,
             )
         except DetectorError as exc:  # unreadable weights, a split that is not there
             problem = str(exc)

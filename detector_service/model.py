@@ -33,6 +33,7 @@ import torch.nn.functional as F
 from pydantic import BaseModel, ConfigDict, Field, PositiveInt, ValidationError, model_validator
 from torch import nn
 
+from detector_service.cpu import InferencePrecision, Precision, resolve_precision
 from detector_service.crops import (
     CropStageConfig,
     boxes_from_window,
@@ -199,9 +200,10 @@ class CropNet(nn.Module):
     def forward(self, windows: torch.Tensor, log_scales: torch.Tensor) -> torch.Tensor:
         """``(K, 3, win, win)`` RGB in 0..255 and their ``(K,)`` ``crops.log_scales`` →
         ``(K, 5)``: the logit and the box."""
-        x = windows.float() * (1.0 / 127.5) - 1.0
+        dtype = next(self.parameters()).dtype  # float32, or bfloat16 (``Detector``)
+        x = windows.to(dtype) * (1.0 / 127.5) - 1.0
         features = self.body(x).flatten(1)
-        out: torch.Tensor = self.head(torch.cat([features, log_scales[:, None].float()], dim=1))
+        out: torch.Tensor = self.head(torch.cat([features, log_scales[:, None].to(dtype)], dim=1))
         return out
 
 
@@ -245,7 +247,7 @@ class CenterNet(nn.Module):
         if images.ndim != 4 or images.shape[1] != 3:
             raise ImageError(f"expected (N, 3, H, W) RGB, got {tuple(images.shape)}")
         height, width = images.shape[2], images.shape[3]
-        x = images.float() * (1.0 / 127.5) - 1.0
+        x = images.to(self.heat.weight.dtype) * (1.0 / 127.5) - 1.0
         pad_h, pad_w = -height % PAD_MULTIPLE, -width % PAD_MULTIPLE
         if pad_h or pad_w:
             x = F.pad(x, (0, pad_w, 0, pad_h))  # 0 is mid-grey after normalising
@@ -348,6 +350,24 @@ def compile_for_inference(model: CenterNet, example: torch.Tensor) -> torch.jit.
         warnings.simplefilter("ignore", DeprecationWarning)  # see above
         traced = torch.jit.trace(_Peaks(channels_last).eval(), example, check_trace=False)
         return torch.jit.freeze(traced)
+
+
+def compile_crop_stage(
+    crops: CropNet, windows: torch.Tensor, scales: torch.Tensor
+) -> torch.jit.ScriptModule:
+    """The crop stage as a frozen TorchScript graph, for any number of windows.
+
+    Why: one window is ~20 small ops, and eager PyTorch's overhead per op, with the
+    weights reordered for oneDNN on every call, is a large share of a window's time
+    (one window: 0.46-0.54 against 0.64 ms eagerly in bfloat16, 0.68-0.78 against 1.08
+    in float32; README, "Detector latency"). Nothing in its forward
+    depends on the window count, so one trace serves every count (tested).
+    """
+    channels_last = copy.deepcopy(crops).eval()
+    channels_last.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)  # see compile_for_inference
+        return torch.jit.freeze(torch.jit.trace(channels_last, (windows, scales)))
 
 
 class _Peaks(nn.Module):
@@ -476,13 +496,28 @@ class Detector:
     Runs under ``torch.inference_mode`` and never touches the thread count: a service
     sets ``torch.set_num_threads(1)`` per worker process itself. With ``compiled`` (and
     no edge head in use) the first frame of each size compiles a graph for that size
-    (``compile_for_inference``), for the first ``COMPILED_SIZES`` sizes seen.
+    (``compile_for_inference``), for the first ``COMPILED_SIZES`` sizes seen, and the
+    first window compiles the crop stage's (``compile_crop_stage``).
+
+    ``precision`` is the arithmetic of the convolutions: ``auto`` (the default) runs
+    them in bfloat16 where the CPU has it natively (``detector_service.cpu``), where
+    on the dev machine both stages took 0.6-0.75 times float32's time with the same
+    detection rate on the card's test split to one drone; the weights stay float32 on
+    disk and the boxes and confidences come out as float32 either way.
     """
 
     def __init__(
-        self, model: CenterNet, refine: bool = True, compiled: bool = True, crop_stage: bool = True
+        self,
+        model: CenterNet,
+        refine: bool = True,
+        compiled: bool = True,
+        crop_stage: bool = True,
+        precision: InferencePrecision = "auto",
     ) -> None:
-        self.model = fold_batchnorm(model)
+        self.precision: Precision = resolve_precision(precision)
+        """The convolutions' arithmetic, ``auto`` made definite for this CPU."""
+        folded = fold_batchnorm(model)
+        self.model = folded.to(torch.bfloat16) if self.precision == "bf16" else folded
         self.config = model.config
         self.refine = refine and model.refine is not None
         """Snap small boxes with the edge head (when the weights have one)."""
@@ -501,6 +536,8 @@ class Detector:
         """``peak_tensors`` of the folded model, eagerly: the forward every graph traces."""
         self.graphs: dict[tuple[int, int], torch.jit.ScriptModule] = {}
         """The compiled graph of each frame size (height, width) seen so far."""
+        self.crop_graph: torch.jit.ScriptModule | None = None
+        """The crop stage's compiled graph, once a window has been looked at."""
         self.parameters = count_parameters(model)
         """Of the trained model (folding drops the BatchNorm parameters)."""
 
@@ -602,7 +639,11 @@ class Detector:
             return found
         centre_all = np.concatenate(centres)
         pixels = torch.from_numpy(np.concatenate(windows)).permute(0, 3, 1, 2)
-        out = crops(pixels, torch.from_numpy(log_scales(side_all, stage.window))).float().numpy()
+        scales = torch.from_numpy(log_scales(side_all, stage.window))
+        if self.crop_graph is None and self.compiled:
+            self.crop_graph = compile_crop_stage(crops, pixels, scales)
+        out = (crops if self.crop_graph is None else self.crop_graph)(pixels, scales)
+        out = out.float().numpy()
         second = 1.0 / (1.0 + np.exp(-out[:, 0].astype(np.float64)))
         confidence = np.sqrt(np.concatenate(kept_scores) * second)
         box_all = boxes_from_window(out[:, 1:], centre_all, side_all, stage.window)

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from detector_service.cpu import InferencePrecision
 from detector_service.model import Detection, Detector, load_weights
 from shared_schemas.detector import DetectedBox, DetectResponse, ModelInfo
 
@@ -49,14 +50,21 @@ class DetectorService:
             top_k=detector.max_boxes,
             edge_head=detector.refine,
             crop_stage=detector.crop_stage,
+            precision=detector.precision,
         )
 
     @classmethod
     def from_file(
-        cls, path: Path, edge_head: bool = True, crop_stage: bool = True
+        cls,
+        path: Path,
+        edge_head: bool = True,
+        crop_stage: bool = True,
+        precision: InferencePrecision = "auto",
     ) -> DetectorService:
         """Load ``path`` (``WeightsError`` if it is missing or not a weights file)."""
-        detector = Detector(load_weights(path), refine=edge_head, crop_stage=crop_stage)
+        detector = Detector(
+            load_weights(path), refine=edge_head, crop_stage=crop_stage, precision=precision
+        )
         digest = hashlib.sha256(path.read_bytes()).hexdigest()
         return cls(detector, path.name, digest)
 

@@ -11,6 +11,7 @@ from pathlib import Path
 
 from pydantic import ConfigDict, Field, SecretStr
 
+from detector_service.cpu import InferencePrecision
 from shared_schemas.auth import TOKEN_ENV
 from shared_schemas.env_settings import EnvSettings
 
@@ -65,4 +66,10 @@ class DetectorServerSettings(EnvSettings):
         description="score and box the best peaks again with the weights' crop stage, "
         "where they have one (a fraction of a millisecond a window); off for the least "
         "latency, at the one-stage detection rate",
+    )
+    precision: InferencePrecision = Field(
+        "auto",
+        description="the convolutions' arithmetic: auto is bf16 where the CPU has it natively "
+        "(avx512_bf16 or amx_bf16; 0.6-0.75x float32's time, the same detection rate), "
+        "else fp32",
     )

@@ -22,6 +22,7 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field, PositiveInt
 from torch.utils.data import DataLoader, get_worker_info
 
+from detector_service.cpu import BF16_CPU_FLAGS, native_bf16
 from detector_service.data import DatasetError, ResolutionBatchSampler, YoloDataset
 from detector_service.evaluation import evaluate
 from detector_service.loss import RegressArea, detection_loss
@@ -294,30 +295,6 @@ def _seed_worker(worker: int) -> None:
     dataset = info.dataset
     assert isinstance(dataset, YoloDataset)
     dataset.rng = np.random.default_rng([info.seed % 2**32, worker])
-
-
-BF16_CPU_FLAGS = ("avx512_bf16", "amx_bf16")
-"""The x86 features that run bfloat16 convolutions natively (``/proc/cpuinfo`` names)."""
-
-
-def native_bf16(cpuinfo: Path = Path("/proc/cpuinfo")) -> bool | None:
-    """Whether this CPU runs bfloat16 natively; None where its flags cannot be read.
-
-    Why ask: without it oneDNN emulates bfloat16, and ``--precision bf16`` is not a
-    little slower but several times slower (on an AVX2-only AMD EPYC, 28 against 244
-    images/s in float32, the shipped recipe's model), where the dev machine's AVX-512
-    BF16 makes it ~1.5x faster.
-    """
-    try:
-        text = cpuinfo.read_text()
-    except OSError:
-        return None
-    flags = {
-        flag for line in text.splitlines() if line.startswith("flags") for flag in line.split()
-    }
-    if not flags:
-        return None
-    return any(flag in flags for flag in BF16_CPU_FLAGS)
 
 
 def _stop_reason(steps: int, epoch_steps: int, planned: int) -> str:

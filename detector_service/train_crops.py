@@ -27,6 +27,7 @@ import torch
 import torch.nn.functional as F
 from pydantic import BaseModel, ConfigDict, Field, PositiveInt
 
+from detector_service.cpu import native_bf16
 from detector_service.crops import (
     CropStageConfig,
     crop_windows,
@@ -47,7 +48,6 @@ from detector_service.model import (
     save_weights,
     weights_extra,
 )
-from detector_service.train import native_bf16
 
 PEAK_FLOOR = 0.01
 """Peaks under this one-stage confidence make no window: they cannot reach any

@@ -100,6 +100,10 @@ class ModelInfo(WireModel):
         False,
         description="whether the best peaks are scored and boxed again by a crop stage",
     )
+    precision: Literal["fp32", "bf16"] = Field(
+        "fp32",
+        description="the arithmetic the convolutions run in: bf16 where the CPU has it natively",
+    )
 
 
 class DetectorLimits(WireModel):

@@ -11,6 +11,7 @@ from pydantic import ValidationError
 
 import detector_service.train_crops as train_crops_module
 from detector_service.card import make_card
+from detector_service.cpu import native_bf16
 from detector_service.crops import (
     NEAR_MARGIN_PX,
     CropStageConfig,
@@ -32,7 +33,7 @@ from detector_service.model import (
     save_weights,
 )
 from detector_service.service import DetectorService
-from detector_service.settings import DetectorServerSettings
+from detector_service.settings import DEFAULT_WEIGHTS, DetectorServerSettings
 from detector_service.train_crops import TrainCropsConfig, peak_windows, train_crops
 
 
@@ -158,7 +159,10 @@ def test_two_stages_decode_only_peaks_that_can_reach_the_threshold(tmp_path: Pat
     save_weights(path, model.eval())
     loaded = load_weights(path)
     assert loaded.crops is not None
-    both, one = Detector(loaded), Detector(loaded, crop_stage=False)
+    # float32: an untrained stage's confidences tie in bfloat16, and ties sort by how
+    # the kernels for one frame and for two happen to round.
+    both = Detector(loaded, precision="fp32")
+    one = Detector(loaded, crop_stage=False, precision="fp32")
     frame = _frame_with_square(70, 50, 76, 54)
     peaks = one.detect(frame, 0.0)
     every = both.detect(frame, 0.0)
@@ -201,6 +205,44 @@ def test_the_service_uses_the_crop_stage_unless_told_not_to(
     assert DetectorService.from_file(one).model_info.crop_stage is False  # none to use
     monkeypatch.setenv("CHASER_DETECTOR_CROP_STAGE", "false")
     assert DetectorServerSettings.from_env({}).crop_stage is False
+
+
+def test_the_service_runs_in_the_precision_it_is_told_and_says_so(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    path = tmp_path / "one.pt"
+    save_weights(path, CenterNet().eval())
+    assert DetectorService.from_file(path, precision="bf16").model_info.precision == "bf16"
+    assert DetectorService.from_file(path, precision="fp32").model_info.precision == "fp32"
+    expected = "bf16" if native_bf16() else "fp32"
+    assert DetectorService.from_file(path).model_info.precision == expected  # auto
+    monkeypatch.setenv("CHASER_DETECTOR_PRECISION", "fp32")
+    assert DetectorServerSettings.from_env({}).precision == "fp32"
+    monkeypatch.setenv("CHASER_DETECTOR_PRECISION", "half")
+    with pytest.raises(ValidationError, match="precision"):
+        DetectorServerSettings.from_env({})
+
+
+def test_the_crop_stage_compiles_once_for_any_window_count() -> None:
+    model = load_weights(DEFAULT_WEIGHTS)
+    assert model.crops is not None  # the shipped weights have a crop stage
+    compiled = Detector(model, precision="fp32")
+    eager = Detector(model, compiled=False, precision="fp32")
+    rng = np.random.default_rng(7)
+    noise = [rng.integers(0, 256, (120, 160, 3), dtype=np.uint8) for _ in range(3)]
+    counts = []
+    for frames, threshold in (([noise[0]], 0.5), (noise, 0.01), ([noise[1]], 0.01)):
+        mine = compiled.detect_batch(frames, threshold)
+        theirs = eager.detect_batch(frames, threshold)
+        assert [len(d) for d in mine] == [len(d) for d in theirs]
+        for a, b in zip(
+            (d for ds in mine for d in ds), (d for ds in theirs for d in ds), strict=True
+        ):
+            assert a.box() == pytest.approx(b.box(), abs=1e-3)
+            assert a.confidence == pytest.approx(b.confidence, abs=1e-5)
+        counts.append(sum(len(d) for d in mine))
+    assert counts[1] > counts[2] > 0  # one graph ran over different numbers of windows
+    assert compiled.crop_graph is not None and eager.crop_graph is None
 
 
 @pytest.fixture(scope="module")
@@ -268,6 +310,14 @@ def test_train_crops_keeps_the_first_stage_and_adds_the_second(
     assert card["architecture"]["crop_stage"]["width"] == 8
     assert card["train"] == {"epochs": 1}  # the first stage's record, and the second's
     assert card["crops"]["run"]["steps"] == summary["steps"] == 30 * (summary["windows"] // 16)
+    # Scored in float32, and in bfloat16 beside it where this CPU has it natively.
+    assert card["inference_precision"] == card["test"]["inference_precision"] == "fp32"
+    if native_bf16():
+        assert set(card["latency_ms_one_thread_bf16"]) == set(card["latency_ms_one_thread"])
+        bf16, fp32 = card["test_bf16"]["misses"], card["test"]["misses"]
+        assert sum(bf16.values()) == sum(fp32.values()) > 0  # the same frames
+    else:
+        assert card["test_bf16"] is None and card["latency_ms_one_thread_bf16"] is None
     with pytest.raises(DetectorError, match="one-stage"):
         train_crops(config.model_copy(update={"weights": out, "out": tmp_path / "x.pt"}))
     more_peaks = config.stage.model_copy(update={"top_k": 11})  # the first stage decodes 10

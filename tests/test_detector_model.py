@@ -22,6 +22,7 @@ from detector_service.card import (
     threshold_split,
     threshold_sweep,
 )
+from detector_service.cpu import native_bf16, resolve_precision
 from detector_service.data import DatasetError, YoloDataset, read_meta
 from detector_service.dataset import DatasetConfig, generate
 from detector_service.evaluation import MISS_KINDS, box_contrast, evaluate, miss_kind
@@ -43,7 +44,7 @@ from detector_service.model import (
     weights_extra,
 )
 from detector_service.settings import DEFAULT_WEIGHTS
-from detector_service.train import TrainDetectorConfig, _seed_worker, native_bf16, train
+from detector_service.train import TrainDetectorConfig, _seed_worker, train
 from detector_service.train import main as train_main
 from shared_schemas.config import OracleNoise
 
@@ -526,6 +527,31 @@ def test_native_bf16_is_read_from_the_cpu_flags(tmp_path: Path) -> None:
     info.write_text("processor\t: 0\n")
     assert native_bf16(info) is None
     assert native_bf16(tmp_path / "missing") is None
+
+
+def test_auto_precision_is_bfloat16_only_where_the_cpu_has_it(tmp_path: Path) -> None:
+    info = tmp_path / "cpuinfo"
+    info.write_text("processor\t: 0\nflags\t\t: fpu sse avx2 amx_bf16\n")
+    assert resolve_precision("auto", info) == "bf16"
+    info.write_text("processor\t: 0\nflags\t\t: fpu sse avx avx2\n")
+    assert resolve_precision("auto", info) == "fp32"
+    assert resolve_precision("auto", tmp_path / "missing") == "fp32"  # unknown: the safe one
+    assert resolve_precision("bf16", info) == "bf16"  # asked for: emulated, but as asked
+    assert resolve_precision("fp32", tmp_path / "missing") == "fp32"
+
+
+def test_a_bfloat16_detector_keeps_float32_weights_and_answers() -> None:
+    """The weights are cast in the detector's own copy, not the caller's model, and the
+    boxes come out as Python floats either way."""
+    torch.manual_seed(0)
+    model = CenterNet().eval()
+    detector = Detector(model, precision="bf16")
+    assert detector.precision == "bf16"
+    assert next(detector.model.parameters()).dtype == torch.bfloat16
+    assert next(model.parameters()).dtype == torch.float32
+    frame = np.random.default_rng(1).integers(0, 256, (120, 160, 3), dtype=np.uint8)
+    found = detector.detect(frame, 0.0)
+    assert found and all(isinstance(v, float) for d in found for v in (*d.box(), d.confidence))
 
 
 def test_train_cli_sets_the_architecture(

@@ -190,6 +190,21 @@ def test_detection_rate_on_fresh_frames(fresh_frames: Path, card: dict) -> None:
     assert report["negative_false_alarm_rate"] <= limit, (limit, report)
 
 
+def test_bfloat16_boxes_the_drones_float32_boxes(fresh_frames: Path) -> None:
+    """``auto`` serves the convolutions in bfloat16 where the CPU has it natively; on
+    the same fresh frames it must find what float32 finds (on the card's test split:
+    1 583 drones against 1 582 of 1 793, at the same threshold)."""
+    fp32 = evaluate(DEFAULT_WEIGHTS, fresh_frames, "test", threads=1, precision="fp32")
+    bf16 = evaluate(DEFAULT_WEIGHTS, fresh_frames, "test", threads=1, precision="bf16")
+    assert (fp32["inference_precision"], bf16["inference_precision"]) == ("fp32", "bf16")
+    drones = fp32["visible_frames"]
+    assert abs(bf16["misses"]["found"] - fp32["misses"]["found"]) <= 0.01 * drones, (fp32, bf16)
+    assert bf16["mean_iou"] == pytest.approx(fp32["mean_iou"], abs=0.01)
+    empty = fp32["negative_frames"]
+    alarms = [round(r["negative_false_alarm_rate"] * empty) for r in (fp32, bf16)]
+    assert abs(alarms[0] - alarms[1]) <= 1, alarms
+
+
 def test_measured_oracle_noise_is_the_cards(card: dict) -> None:
     noise = detector_noise()
     assert noise == oracle_noise(card["test"])

@@ -117,7 +117,8 @@ def test_window_sampler_jitters_within_bounds_and_skips_large_boxes() -> None:
 def test_detector_snaps_a_small_box_to_the_edge_heads_pixels() -> None:
     """With the edge head set by hand to fire on one dark blob, the box is the blob's."""
     torch.manual_seed(0)
-    detector = Detector(CenterNet(DetectorConfig(refine_channels=8, threshold=0.1)))
+    model = CenterNet(DetectorConfig(refine_channels=8, threshold=0.1))
+    detector = Detector(model, precision="fp32")  # the head set by hand below is float32
     head = detector.model.refine
     assert head is not None
     image = np.full((120, 160, 3), 200, dtype=np.uint8)

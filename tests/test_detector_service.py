@@ -58,6 +58,11 @@ MAX_BODY = 2 << 20
 MAX_PIXELS = 400_000
 MAX_BATCH = 8
 SERVER_ARGS = [
+    # float32: the answers are compared with the in-process detector's to 1e-4, and
+    # these untrained weights' confidences tie in bfloat16 (the quality tests serve
+    # the shipped weights in ``auto``).
+    "--precision",
+    "fp32",
     "--max-body",
     str(MAX_BODY),
     "--max-pixels",
@@ -164,7 +169,7 @@ def weights(fresh_weights: Path) -> Path:
 
 @pytest.fixture(scope="module")
 def detector(weights: Path) -> Detector:
-    return Detector(load_weights(weights))
+    return Detector(load_weights(weights), precision="fp32")  # as SERVER_ARGS serve
 
 
 @pytest.fixture(scope="module")
@@ -211,6 +216,7 @@ def test_info_describes_model_limits_and_worker(server: LocalDetectorServer, wei
     assert info["model"]["default_threshold"] == 0.3
     assert info["model"]["edge_head"] is False  # these weights have none
     assert info["model"]["crop_stage"] is False
+    assert info["model"]["precision"] == "fp32"  # --precision fp32 reached the worker
     assert set(info["input_types"]) == {"image/png", "image/jpeg", RAW, "image/x-raw-rgb"}
     assert info["limits"] == {
         "max_body_bytes": MAX_BODY,

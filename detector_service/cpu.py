@@ -1,0 +1,48 @@
+"""What this CPU does natively, and the arithmetic the detector runs in because of it.
+
+Why one module: training (``--precision bf16``) and inference (``Detector(precision=)``)
+both ask whether bfloat16 is native here, and a wrong answer is not a little slower
+but several times slower, so the question has one answer in one place.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+BF16_CPU_FLAGS = ("avx512_bf16", "amx_bf16")
+"""The x86 features that run bfloat16 convolutions natively (``/proc/cpuinfo`` names)."""
+
+Precision = Literal["fp32", "bf16"]
+"""The arithmetic a detector's convolutions run in."""
+InferencePrecision = Literal["auto", "fp32", "bf16"]
+"""What a caller asks for: ``auto`` is bfloat16 where it is native, else float32."""
+
+
+def native_bf16(cpuinfo: Path = Path("/proc/cpuinfo")) -> bool | None:
+    """Whether this CPU runs bfloat16 natively; None where its flags cannot be read.
+
+    Why ask: without it oneDNN emulates bfloat16, and bfloat16 is not a little slower
+    but several times slower (training the shipped recipe's model on an AVX2-only AMD
+    EPYC: 28 against 244 images/s in float32), where the dev machine's AVX-512 BF16
+    makes training ~1.5x and inference 1.3-1.7x faster.
+    """
+    try:
+        text = cpuinfo.read_text()
+    except OSError:
+        return None
+    flags = {
+        flag for line in text.splitlines() if line.startswith("flags") for flag in line.split()
+    }
+    if not flags:
+        return None
+    return any(flag in flags for flag in BF16_CPU_FLAGS)
+
+
+def resolve_precision(
+    requested: InferencePrecision, cpuinfo: Path = Path("/proc/cpuinfo")
+) -> Precision:
+    """``auto`` made definite: bfloat16 only where the CPU says it is native."""
+    if requested != "auto":
+        return requested
+    return "bf16" if native_bf16(cpuinfo) else "fp32"
