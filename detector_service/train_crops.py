@@ -337,6 +337,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=int, default=d.threads)
     parser.add_argument("--width", type=int, default=d.stage.width, help="crop-stage channels")
     parser.add_argument(
+        "--window",
+        type=int,
+        default=d.stage.window,
+        help="side of a window's own pixels, whatever its side in the frame (a multiple of 8)",
+    )
+    parser.add_argument(
         "--downsamples",
         type=int,
         choices=[2, 3],
@@ -359,7 +365,9 @@ def _config_of(args: argparse.Namespace) -> TrainCropsConfig:
         data=args.data,
         weights=args.weights,
         out=args.out,
-        stage=CropStageConfig(width=args.width, downsamples=args.downsamples, top_k=args.top_k),
+        stage=CropStageConfig(
+            width=args.width, window=args.window, downsamples=args.downsamples, top_k=args.top_k
+        ),
         epochs=args.epochs,
         batch=args.batch,
         lr=args.lr,

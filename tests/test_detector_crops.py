@@ -339,9 +339,10 @@ def test_train_crops_cli_passes_the_stage_options(
     monkeypatch.setattr(train_crops_module, "train_crops", record)
     argv = ["--data", str(tmp_path), "--weights", "one.pt", "--out", "both.pt"]
     options = ["--width", "8", "--downsamples", "3", "--top-k", "7", "--jitter-windows", "3"]
-    assert train_crops_module.main(argv + options) == 0
+    assert train_crops_module.main([*argv, *options, "--window", "48"]) == 0
     (config,) = seen
-    assert (config.stage.width, config.stage.downsamples, config.stage.top_k) == (8, 3, 7)
+    stage = config.stage
+    assert (stage.width, stage.window, stage.downsamples, stage.top_k) == (8, 48, 3, 7)
     assert config.jitter_windows == 3
 
 
@@ -351,3 +352,7 @@ def test_train_crops_cli_refuses_a_bad_option_by_name(
     argv = ["--data", str(tmp_path), "--weights", "one.pt", "--out", "both.pt", "--top-k", "0"]
     assert train_crops_module.main(argv) == 2
     assert "top_k" in capsys.readouterr().err
+    # 36 does not halve three times to whole pixels
+    bad_window = [*argv[:-2], "--window", "36", "--downsamples", "3"]
+    assert train_crops_module.main(bad_window) == 2
+    assert "window 36" in capsys.readouterr().err

@@ -169,7 +169,7 @@ def test_card_command_repeats_the_recorded_crop_stage(card: dict) -> None:
     recorded = card["crops"]["config"]
     for option in ("epochs", "batch", "lr", "seed", "threads", "jitter_windows", "precision"):
         assert args[option] == recorded[option], option
-    for option in ("width", "downsamples", "top_k"):
+    for option in ("width", "window", "downsamples", "top_k"):
         assert (
             args[option] == recorded["stage"][option] == card["architecture"]["crop_stage"][option]
         ), option
