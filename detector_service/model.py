@@ -501,7 +501,7 @@ class Detector:
 
     ``precision`` is the arithmetic of the convolutions: ``auto`` (the default) runs
     them in bfloat16 where the CPU has it natively (``detector_service.cpu``), where
-    on the dev machine both stages took 0.6-0.75 times float32's time with the same
+    on the dev machine both stages took 0.58-0.79 times float32's time with the same
     detection rate on the card's test split to one drone; the weights stay float32 on
     disk and the boxes and confidences come out as float32 either way.
     """

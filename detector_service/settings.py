@@ -70,6 +70,6 @@ class DetectorServerSettings(EnvSettings):
     precision: InferencePrecision = Field(
         "auto",
         description="the convolutions' arithmetic: auto is bf16 where the CPU has it natively "
-        "(avx512_bf16 or amx_bf16; 0.6-0.75x float32's time, the same detection rate), "
+        "(avx512_bf16 or amx_bf16; 0.58-0.79x float32's time, the same detection rate), "
         "else fp32",
     )
