@@ -6,6 +6,9 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import get_args
+
+from detector_service.cpu import InferencePrecision
 
 
 def add_commands(subparsers: argparse._SubParsersAction) -> None:
@@ -96,7 +99,7 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
     )
     serve.add_argument(
         "--precision",
-        choices=("auto", "fp32", "bf16"),
+        choices=get_args(InferencePrecision),
         help="the convolutions' arithmetic (default auto: bf16 where the CPU has it "
         "natively, else fp32; CHASER_DETECTOR_PRECISION)",
     )
