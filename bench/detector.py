@@ -54,7 +54,7 @@ import numpy as np
 import torch
 
 from detector_service.client import DetectorClient
-from detector_service.cpu import native_bf16
+from detector_service.cpu import BF16_CPU_FLAGS, native_bf16
 from detector_service.local_server import LocalDetectorServer
 from detector_service.model import CenterNet, Detector, load_weights, save_weights
 from detector_service.settings import DEFAULT_WEIGHTS
@@ -342,7 +342,7 @@ def main() -> None:
                 args.budget,
             )
             if native_bf16()
-            else {"skipped": "this CPU has no native bfloat16 (avx512_bf16 or amx_bf16)"}
+            else {"skipped": f"this CPU has no native bfloat16 ({' or '.join(BF16_CPU_FLAGS)})"}
         )
         compared = (
             side_by_side(

@@ -10,11 +10,11 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
+from shared_schemas.detector import Precision
+
 BF16_CPU_FLAGS = ("avx512_bf16", "amx_bf16")
 """The x86 features that run bfloat16 convolutions natively (``/proc/cpuinfo`` names)."""
 
-Precision = Literal["fp32", "bf16"]
-"""The arithmetic a detector's convolutions run in."""
 InferencePrecision = Literal["auto", "fp32", "bf16"]
 """What a caller asks for: ``auto`` is bfloat16 where it is native, else float32."""
 

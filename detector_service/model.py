@@ -33,7 +33,7 @@ import torch.nn.functional as F
 from pydantic import BaseModel, ConfigDict, Field, PositiveInt, ValidationError, model_validator
 from torch import nn
 
-from detector_service.cpu import InferencePrecision, Precision, resolve_precision
+from detector_service.cpu import InferencePrecision, resolve_precision
 from detector_service.crops import (
     CropStageConfig,
     boxes_from_window,
@@ -42,6 +42,7 @@ from detector_service.crops import (
     peak_windows_geometry,
 )
 from detector_service.refine import box_from_logits, crop_window, window_origin
+from shared_schemas.detector import Precision
 
 WEIGHTS_FORMAT = "chaser-detector/1"
 PAD_MULTIPLE = 16
@@ -247,7 +248,8 @@ class CenterNet(nn.Module):
         if images.ndim != 4 or images.shape[1] != 3:
             raise ImageError(f"expected (N, 3, H, W) RGB, got {tuple(images.shape)}")
         height, width = images.shape[2], images.shape[3]
-        x = images.to(self.heat.weight.dtype) * (1.0 / 127.5) - 1.0
+        dtype = next(self.parameters()).dtype  # float32, or bfloat16 (``Detector``)
+        x = images.to(dtype) * (1.0 / 127.5) - 1.0
         pad_h, pad_w = -height % PAD_MULTIPLE, -width % PAD_MULTIPLE
         if pad_h or pad_w:
             x = F.pad(x, (0, pad_w, 0, pad_h))  # 0 is mid-grey after normalising

@@ -84,6 +84,10 @@ class BatchDetectResponse(WireModel):
     latency_ms: float = Field(description="server-side time for the whole batch, ms")
 
 
+Precision = Literal["fp32", "bf16"]
+"""The arithmetic a detector's convolutions run in (``detector_service.cpu`` picks it)."""
+
+
 class ModelInfo(WireModel):
     name: str
     parameters: int
@@ -100,7 +104,7 @@ class ModelInfo(WireModel):
         False,
         description="whether the best peaks are scored and boxed again by a crop stage",
     )
-    precision: Literal["fp32", "bf16"] = Field(
+    precision: Precision = Field(
         "fp32",
         description="the arithmetic the convolutions run in: bf16 where the CPU has it natively",
     )
