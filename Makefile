@@ -81,8 +81,8 @@ policy: venv
 # the threshold it keeps beside the crop stage, 16 for the crop stage, 5 for the card of
 # both stages, by the machine's state; training takes 9 GB of memory for the decoded frames).
 DETECTOR_DATA_CMD := chaser detector dataset --out data/detector --train 15000 --val 2400 --test 2000 --calib 4000 --seed 0 --below-prob 0.3
-DETECTOR_TRAIN_CMD := chaser detector train --data data/detector --out runs/detector/one_stage.pt --epochs 60 --batch 32 --lr 3e-3 --seed 0 --threads 2 --workers 0 --cache-frames --precision bf16 --max-minutes 55 --eval-split val --regress-area neighbourhood --min-radius 1 --iou-weight 1 --negative-weight 10
-DETECTOR_CROPS_CMD := chaser detector train-crops --data data/detector --weights runs/detector/one_stage.pt --out detector_service/weights/detector.pt --epochs 12 --batch 256 --lr 3e-3 --seed 0 --threads 2 --width 24 --downsamples 3 --jitter-windows 2 --precision bf16
+DETECTOR_TRAIN_CMD := chaser detector train --data data/detector --out runs/detector/one_stage.pt --epochs 60 --batch 32 --lr 3e-3 --seed 0 --threads 2 --workers 0 --cache-frames --precision auto --max-minutes 55 --eval-split val --regress-area neighbourhood --min-radius 1 --iou-weight 1 --negative-weight 10
+DETECTOR_CROPS_CMD := chaser detector train-crops --data data/detector --weights runs/detector/one_stage.pt --out detector_service/weights/detector.pt --epochs 12 --batch 256 --lr 3e-3 --seed 0 --threads 2 --width 24 --downsamples 3 --jitter-windows 2 --precision auto
 detector: venv
 	$(BIN)/$(DETECTOR_DATA_CMD)
 	$(BIN)/$(DETECTOR_TRAIN_CMD)

@@ -375,6 +375,9 @@ def main() -> None:
             "python": platform.python_version(),
             "torch": torch.__version__,
             "torch_threads": torch.get_num_threads(),
+            # The vector unit the kernels run on, and bfloat16: the figures differ by both.
+            "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+            "native_bf16": native_bf16(),
         },
         "weights": source,
         "parameters": detector.parameters,

@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 from typing import get_args
 
-from detector_service.cpu import InferencePrecision
+from detector_service.cpu import RequestedPrecision
 
 
 def add_commands(subparsers: argparse._SubParsersAction) -> None:
@@ -99,7 +99,7 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
     )
     serve.add_argument(
         "--precision",
-        choices=get_args(InferencePrecision),
+        choices=get_args(RequestedPrecision),
         help="the convolutions' arithmetic (default auto: bf16 where the CPU has it "
         "natively, else fp32; CHASER_DETECTOR_PRECISION)",
     )

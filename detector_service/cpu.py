@@ -1,12 +1,14 @@
 """What this CPU does natively, and the arithmetic the detector runs in because of it.
 
-Why one module: training (``--precision bf16``) and inference (``Detector(precision=)``)
-both ask whether bfloat16 is native here, and a wrong answer is not a little slower
-but several times slower, so the question has one answer in one place.
+Why one module: training (``train --precision``, ``train-crops --precision``) and
+inference (``Detector(precision=)``) all ask whether bfloat16 is native here, and a
+wrong answer is not a little slower but several times slower, so the question has one
+answer in one place.
 """
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 from typing import Literal
 
@@ -15,8 +17,9 @@ from shared_schemas.detector import Precision
 BF16_CPU_FLAGS = ("avx512_bf16", "amx_bf16")
 """The x86 features that run bfloat16 convolutions natively (``/proc/cpuinfo`` names)."""
 
-InferencePrecision = Literal["auto", "fp32", "bf16"]
-"""What a caller asks for: ``auto`` is bfloat16 where it is native, else float32."""
+RequestedPrecision = Literal["auto", "fp32", "bf16"]
+"""What a caller asks for, to train or to serve: ``auto`` is bfloat16 where it is native,
+else float32."""
 
 
 def native_bf16(cpuinfo: Path = Path("/proc/cpuinfo")) -> bool | None:
@@ -40,9 +43,27 @@ def native_bf16(cpuinfo: Path = Path("/proc/cpuinfo")) -> bool | None:
 
 
 def resolve_precision(
-    requested: InferencePrecision, cpuinfo: Path = Path("/proc/cpuinfo")
+    requested: RequestedPrecision, cpuinfo: Path = Path("/proc/cpuinfo")
 ) -> Precision:
     """``auto`` made definite: bfloat16 only where the CPU says it is native."""
     if requested != "auto":
         return requested
     return "bf16" if native_bf16(cpuinfo) else "fp32"
+
+
+def training_precision(
+    requested: RequestedPrecision, command: str, cpuinfo: Path = Path("/proc/cpuinfo")
+) -> Precision:
+    """The arithmetic a training run's forward pass takes (``resolve_precision``), said on
+    stderr when it is bfloat16 asked for by name on a CPU that would emulate it: there
+    the run takes several times float32's time (``native_bf16``), and ``auto`` would
+    not have."""
+    if requested == "bf16" and native_bf16(cpuinfo) is False:
+        print(
+            f"{command}: this CPU has no native bfloat16 ({' or '.join(BF16_CPU_FLAGS)}): "
+            "--precision bf16 is emulated and runs several times slower than fp32 "
+            "(--precision auto takes fp32 here)",
+            file=sys.stderr,
+            flush=True,
+        )
+    return resolve_precision(requested, cpuinfo)

@@ -20,7 +20,7 @@ from typing import Any, get_args
 import numpy as np
 import torch
 
-from detector_service.cpu import InferencePrecision
+from detector_service.cpu import RequestedPrecision
 from detector_service.data import YoloDataset
 from detector_service.model import Detection, Detector, DetectorError, load_weights
 from detector_service.refine import Box
@@ -209,7 +209,7 @@ def evaluate(
     threads: int | None = None,
     edge_head: bool = True,
     crop_stage: bool = True,
-    precision: InferencePrecision = "auto",
+    precision: RequestedPrecision = "auto",
 ) -> dict[str, Any]:
     """Precision, recall, mean IoU and detection rate on one split, with breakdowns
     (the boxes snapped by the weights' edge head unless ``edge_head`` is False, and
@@ -333,7 +333,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--precision",
-        choices=get_args(InferencePrecision),
+        choices=get_args(RequestedPrecision),
         default="auto",
         help="the convolutions' arithmetic (default auto: bf16 where the CPU has it natively)",
     )

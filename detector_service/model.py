@@ -33,7 +33,7 @@ import torch.nn.functional as F
 from pydantic import BaseModel, ConfigDict, Field, PositiveInt, ValidationError, model_validator
 from torch import nn
 
-from detector_service.cpu import InferencePrecision, resolve_precision
+from detector_service.cpu import RequestedPrecision, resolve_precision
 from detector_service.crops import (
     CropStageConfig,
     boxes_from_window,
@@ -514,7 +514,7 @@ class Detector:
         refine: bool = True,
         compiled: bool = True,
         crop_stage: bool = True,
-        precision: InferencePrecision = "auto",
+        precision: RequestedPrecision = "auto",
     ) -> None:
         self.precision: Precision = resolve_precision(precision)
         """The convolutions' arithmetic, ``auto`` made definite for this CPU."""

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from detector_service.cpu import InferencePrecision
+from detector_service.cpu import RequestedPrecision
 from detector_service.model import Detection, Detector, load_weights
 from shared_schemas.detector import DetectedBox, DetectResponse, ModelInfo
 
@@ -59,7 +59,7 @@ class DetectorService:
         path: Path,
         edge_head: bool = True,
         crop_stage: bool = True,
-        precision: InferencePrecision = "auto",
+        precision: RequestedPrecision = "auto",
     ) -> DetectorService:
         """Load ``path`` (``WeightsError`` if it is missing or not a weights file)."""
         detector = Detector(

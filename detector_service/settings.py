@@ -11,7 +11,7 @@ from pathlib import Path
 
 from pydantic import ConfigDict, Field, SecretStr
 
-from detector_service.cpu import InferencePrecision
+from detector_service.cpu import RequestedPrecision
 from shared_schemas.auth import TOKEN_ENV
 from shared_schemas.env_settings import EnvSettings
 
@@ -67,7 +67,7 @@ class DetectorServerSettings(EnvSettings):
         "where they have one (a fraction of a millisecond a window); off for the least "
         "latency, at the one-stage detection rate",
     )
-    precision: InferencePrecision = Field(
+    precision: RequestedPrecision = Field(
         "auto",
         description="the convolutions' arithmetic: auto is bf16 where the CPU has it natively "
         "(avx512_bf16 or amx_bf16; 0.58-0.79x float32's time, the same detection rate), "

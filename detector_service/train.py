@@ -15,14 +15,14 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, get_args
 
 import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field, PositiveInt
 from torch.utils.data import DataLoader, get_worker_info
 
-from detector_service.cpu import BF16_CPU_FLAGS, native_bf16
+from detector_service.cpu import RequestedPrecision, training_precision
 from detector_service.data import DatasetError, ResolutionBatchSampler, YoloDataset
 from detector_service.evaluation import evaluate
 from detector_service.loss import RegressArea, detection_loss
@@ -64,11 +64,13 @@ class TrainDetectorConfig(BaseModel):
         "(3 bytes a pixel: 9 GB for the shipped 15 000-frame split, which loader "
         "processes share from the fork), so reading one is a crop, not a PNG decode",
     )
-    precision: Literal["fp32", "bf16"] = Field(
+    precision: RequestedPrecision = Field(
         "fp32",
         description="arithmetic of the forward pass: bf16 runs it under torch's CPU "
         "autocast (convolutions in bfloat16, the weights, BatchNorm statistics and losses "
-        "in float32), about 1.5x faster a step where the CPU has AVX-512 BF16",
+        "in float32), about 1.5x faster a step where the CPU has AVX-512 BF16 and several "
+        "times slower where it is emulated; auto: bf16 where it is native, else fp32 "
+        "(the run record's precision says which ran)",
     )
     channels_last: bool = Field(
         True,
@@ -172,14 +174,7 @@ def train(
     )
     if len(dataset) == 0:
         raise DatasetError(f"{config.data}: the train split is empty")
-    if config.precision == "bf16" and native_bf16() is False:
-        print(
-            "chaser detector train: this CPU has no native bfloat16 "
-            f"({' or '.join(BF16_CPU_FLAGS)}): --precision bf16 is emulated and runs "
-            "several times slower than fp32",
-            file=sys.stderr,
-            flush=True,
-        )
+    precision = training_precision(config.precision, "chaser detector train")
     decode_start = clock()
     if config.cache_frames:  # before the clock starts: it times training, not decoding
         dataset.preload(threads=config.threads)
@@ -215,7 +210,7 @@ def train(
         for batch in loader:
             if config.channels_last:
                 batch["image"] = batch["image"].contiguous(memory_format=torch.channels_last)
-            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=config.precision == "bf16"):
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16"):
                 losses = _losses(model, batch, config)
             optimiser.zero_grad(set_to_none=True)
             losses["loss"].backward()
@@ -262,6 +257,7 @@ def train(
         "seconds": round(seconds, 2),
         "decode_seconds": round(decode_seconds, 2),
         "images_per_s": round(images / seconds, 1) if seconds > 0 else None,
+        "precision": precision,
         "epoch_losses": [round(v, 5) for v in epoch_losses],
         "step_losses": [round(v, 5) for v in step_losses],
     }
@@ -276,6 +272,7 @@ def train(
             "seconds",
             "decode_seconds",
             "images_per_s",
+            "precision",
         )
     }
     extra: dict[str, Any] = {"train": config.model_dump(mode="json"), "run": run}
@@ -389,9 +386,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--precision",
-        choices=["fp32", "bf16"],
+        choices=get_args(RequestedPrecision),
         default=d.precision,
-        help="forward pass in float32 or under bfloat16 autocast",
+        help="forward pass in float32 or under bfloat16 autocast; auto: bf16 where the CPU "
+        "has it natively, else fp32",
     )
     parser.add_argument(
         "--max-minutes",

@@ -20,14 +20,14 @@ from collections import defaultdict
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, get_args
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from pydantic import BaseModel, ConfigDict, Field, PositiveInt
 
-from detector_service.cpu import native_bf16
+from detector_service.cpu import RequestedPrecision, training_precision
 from detector_service.crops import (
     CropStageConfig,
     crop_windows,
@@ -48,6 +48,7 @@ from detector_service.model import (
     save_weights,
     weights_extra,
 )
+from shared_schemas.detector import Precision
 
 PEAK_FLOOR = 0.01
 """Peaks under this one-stage confidence make no window: they cannot reach any
@@ -79,8 +80,10 @@ class TrainCropsConfig(BaseModel):
     brightness: tuple[float, float] = Field((0.7, 1.3), description="random gain range")
     box_weight: float = Field(0.5, ge=0.0, description="smooth L1 of the box, window pixels")
     giou_weight: float = Field(2.0, ge=0.0)
-    precision: Literal["fp32", "bf16"] = Field(
-        "bf16", description="the forward pass in float32 or under bfloat16 autocast"
+    precision: RequestedPrecision = Field(
+        "auto",
+        description="the forward pass in float32 or under bfloat16 autocast; auto: bf16 "
+        "where the CPU has it natively, else fp32 (the run record's precision says which ran)",
     )
     max_steps: PositiveInt | None = Field(None, description="stop early (tests, timing)")
 
@@ -201,13 +204,7 @@ def train_crops(config: TrainCropsConfig) -> dict[str, Any]:
     """Extract the windows, train the crop stage, save both stages to ``config.out``."""
     torch.manual_seed(config.seed)
     torch.set_num_threads(config.threads)
-    if config.precision == "bf16" and native_bf16() is False:
-        print(
-            "chaser detector train-crops: this CPU has no native bfloat16: bf16 is "
-            "emulated and runs several times slower than fp32",
-            file=sys.stderr,
-            flush=True,
-        )
+    precision = training_precision(config.precision, "chaser detector train-crops")
     one_stage = load_weights(config.weights)
     if one_stage.config.crop_stage is not None or one_stage.refine is not None:
         raise DetectorError(f"{config.weights}: not one-stage weights (they have a second head)")
@@ -235,7 +232,7 @@ def train_crops(config: TrainCropsConfig) -> dict[str, Any]:
         flush=True,
     )
     net = CropNet(config.stage).to(memory_format=torch.channels_last)  # type: ignore[call-overload]
-    history = _fit(net, windows, config)
+    history = _fit(net, windows, config, precision)
     stage = config.stage.model_copy(update={"first_stage_threshold": one_stage.config.threshold})
     model = CenterNet(one_stage.config.model_copy(update={"crop_stage": stage}))
     model.load_state_dict(one_stage.state_dict(), strict=False)
@@ -251,6 +248,7 @@ def train_crops(config: TrainCropsConfig) -> dict[str, Any]:
         "epoch_losses": history["epoch_losses"],
         "final_terms": history["final"],
         "crop_stage_parameters": count_parameters(net),
+        "precision": precision,
     }
     extra = weights_extra(config.weights) | {
         "crops": {"config": config.model_dump(mode="json"), "run": summary}
@@ -259,8 +257,11 @@ def train_crops(config: TrainCropsConfig) -> dict[str, Any]:
     return summary
 
 
-def _fit(net: CropNet, windows: Windows, config: TrainCropsConfig) -> dict[str, Any]:
-    """AdamW over a one-cycle schedule, with flips and a brightness gain."""
+def _fit(
+    net: CropNet, windows: Windows, config: TrainCropsConfig, precision: Precision
+) -> dict[str, Any]:
+    """AdamW over a one-cycle schedule, with flips and a brightness gain, the forward pass
+    in ``precision``."""
     pixels = torch.from_numpy(windows.pixels).permute(0, 3, 1, 2)
     scales = torch.from_numpy(windows.log_scales)
     positive = torch.from_numpy(windows.positive)
@@ -285,7 +286,7 @@ def _fit(net: CropNet, windows: Windows, config: TrainCropsConfig) -> dict[str, 
                 break
             rows = order[b * config.batch : (b + 1) * config.batch]
             x, t = _augmented(pixels[rows], targets[rows].clone(), config, generator)
-            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=config.precision == "bf16"):
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16"):
                 out = net(x, scales[rows])
             terms = crop_loss(out.float(), positive[rows], t, config.box_weight, config.giou_weight)
             opt.zero_grad(set_to_none=True)
@@ -356,7 +357,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="most peaks of a frame looked at again, in training and at inference",
     )
     parser.add_argument("--jitter-windows", type=int, default=d.jitter_windows)
-    parser.add_argument("--precision", choices=["fp32", "bf16"], default=d.precision)
+    parser.add_argument(
+        "--precision",
+        choices=get_args(RequestedPrecision),
+        default=d.precision,
+        help="the forward pass in float32 or under bfloat16 autocast; auto: bf16 where the "
+        "CPU has it natively, else fp32",
+    )
     parser.add_argument("--max-steps", type=int, default=None)
 
 

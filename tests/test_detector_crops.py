@@ -310,6 +310,7 @@ def test_train_crops_keeps_the_first_stage_and_adds_the_second(
     assert card["architecture"]["crop_stage"]["width"] == 8
     assert card["train"] == {"epochs": 1}  # the first stage's record, and the second's
     assert card["crops"]["run"]["steps"] == summary["steps"] == 30 * (summary["windows"] // 16)
+    assert card["crops"]["run"]["precision"] == "fp32"  # what ran, beside what was asked
     # Scored in float32, and in bfloat16 beside it where this CPU has it natively.
     assert card["inference_precision"] == card["test"]["inference_precision"] == "fp32"
     if native_bf16():
@@ -344,6 +345,9 @@ def test_train_crops_cli_passes_the_stage_options(
     stage = config.stage
     assert (stage.width, stage.window, stage.downsamples, stage.top_k) == (8, 48, 3, 7)
     assert config.jitter_windows == 3
+    assert config.precision == "auto"  # the default: bfloat16 only where it is native
+    assert train_crops_module.main([*argv, "--precision", "fp32"]) == 0
+    assert seen[-1].precision == "fp32"
 
 
 def test_train_crops_cli_refuses_a_bad_option_by_name(

@@ -22,7 +22,7 @@ from detector_service.card import (
     threshold_split,
     threshold_sweep,
 )
-from detector_service.cpu import native_bf16, resolve_precision
+from detector_service.cpu import native_bf16, resolve_precision, training_precision
 from detector_service.data import DatasetError, YoloDataset, read_meta
 from detector_service.dataset import DatasetConfig, generate
 from detector_service.evaluation import MISS_KINDS, box_contrast, evaluate, miss_kind
@@ -540,6 +540,26 @@ def test_auto_precision_is_bfloat16_only_where_the_cpu_has_it(tmp_path: Path) ->
     assert resolve_precision("fp32", tmp_path / "missing") == "fp32"
 
 
+def test_training_takes_auto_as_the_cpu_allows_and_warns_of_emulated_bf16(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``auto`` trains in bfloat16 only where it is native; bfloat16 asked for by name
+    where it would be emulated (several times slower) still runs, with a warning."""
+    info = tmp_path / "cpuinfo"
+    info.write_text("processor\t: 0\nflags\t\t: fpu sse avx avx2\n")
+    assert training_precision("auto", "chaser detector train", info) == "fp32"
+    assert training_precision("fp32", "chaser detector train", info) == "fp32"
+    assert capsys.readouterr().err == ""
+    assert training_precision("bf16", "chaser detector train-crops", info) == "bf16"
+    warning = capsys.readouterr().err
+    assert warning.startswith("chaser detector train-crops: this CPU has no native bfloat16")
+    assert "--precision auto takes fp32 here" in warning
+    info.write_text("processor\t: 0\nflags\t\t: fpu sse avx2 avx512_bf16\n")
+    assert training_precision("auto", "chaser detector train", info) == "bf16"
+    assert training_precision("bf16", "chaser detector train", info) == "bf16"
+    assert capsys.readouterr().err == ""
+
+
 def test_a_bfloat16_detector_keeps_float32_weights_and_answers() -> None:
     """The weights are cast in the detector's own copy, not the caller's model, and the
     boxes come out as Python floats either way."""
@@ -688,6 +708,8 @@ def test_bf16_autocast_trains_repeatably_and_saves_float32(
         assert all(t.is_contiguous() for t in state.values())
         assert {t.dtype for t in state.values()} <= {torch.float32, torch.int64}
     assert weights_extra(tmp_path / "bf16.pt")["train"]["precision"] == "bf16"
+    assert [r["precision"] for r in runs] == ["fp32", "bf16", "bf16"]  # what ran
+    assert weights_extra(tmp_path / "bf16.pt")["run"]["precision"] == "bf16"
 
 
 def _planned_1000_steps(data: Path, tmp_path: Path, max_minutes: float) -> TrainDetectorConfig:
