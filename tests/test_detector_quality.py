@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 
 from detector_service.card import SHIPPED_CARD, detector_noise, oracle_noise
+from detector_service.cpu import BF16_CPU_FLAGS, native_bf16
 from detector_service.dataset import DatasetConfig, generate
 from detector_service.evaluation import evaluate
 from detector_service.local_server import LocalDetectorServer
@@ -190,10 +191,18 @@ def test_detection_rate_on_fresh_frames(fresh_frames: Path, card: dict) -> None:
     assert report["negative_false_alarm_rate"] <= limit, (limit, report)
 
 
+@pytest.mark.skipif(
+    not native_bf16(),
+    reason=f"needs a CPU with native bfloat16 ({' or '.join(BF16_CPU_FLAGS)}): elsewhere "
+    "auto serves float32, and emulated bfloat16 takes minutes over these frames",
+)
 def test_bfloat16_boxes_the_drones_float32_boxes(fresh_frames: Path) -> None:
     """``auto`` serves the convolutions in bfloat16 where the CPU has it natively; on
     the same fresh frames it must find what float32 finds (on the card's test split:
-    1 583 drones against 1 582 of 1 793, at the same threshold)."""
+    1 583 drones against 1 582 of 1 793, at the same threshold). Where bfloat16 is
+    emulated it is never served (``auto`` takes float32), and over these frames it took
+    115 s against the whole suite's 13 min on an AVX2-only CPU; the unit tests of
+    ``test_detector_model.py`` still run the bfloat16 detector there."""
     fp32 = evaluate(DEFAULT_WEIGHTS, fresh_frames, "test", threads=1, precision="fp32")
     bf16 = evaluate(DEFAULT_WEIGHTS, fresh_frames, "test", threads=1, precision="bf16")
     assert (fp32["inference_precision"], bf16["inference_precision"]) == ("fp32", "bf16")
