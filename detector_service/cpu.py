@@ -8,9 +8,10 @@ answer in one place.
 
 from __future__ import annotations
 
+import argparse
 import sys
 from pathlib import Path
-from typing import Literal
+from typing import Literal, get_args
 
 from shared_schemas.detector import Precision
 
@@ -67,3 +68,17 @@ def training_precision(
             flush=True,
         )
     return resolve_precision(requested, cpuinfo)
+
+
+def add_training_precision_option(
+    parser: argparse.ArgumentParser, default: RequestedPrecision
+) -> None:
+    """``--precision`` of both trainers (``train``, ``train-crops``): one option, read by
+    ``training_precision``."""
+    parser.add_argument(
+        "--precision",
+        choices=get_args(RequestedPrecision),
+        default=default,
+        help="the forward pass in float32 or under bfloat16 autocast; auto: bf16 where the "
+        "CPU has it natively, else fp32",
+    )

@@ -15,14 +15,18 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any, get_args
+from typing import Any
 
 import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field, PositiveInt
 from torch.utils.data import DataLoader, get_worker_info
 
-from detector_service.cpu import RequestedPrecision, training_precision
+from detector_service.cpu import (
+    RequestedPrecision,
+    add_training_precision_option,
+    training_precision,
+)
 from detector_service.data import DatasetError, ResolutionBatchSampler, YoloDataset
 from detector_service.evaluation import evaluate
 from detector_service.loss import RegressArea, detection_loss
@@ -384,13 +388,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="decode the train frames into memory before training (9 GB for the shipped data)",
     )
-    parser.add_argument(
-        "--precision",
-        choices=get_args(RequestedPrecision),
-        default=d.precision,
-        help="forward pass in float32 or under bfloat16 autocast; auto: bf16 where the CPU "
-        "has it natively, else fp32",
-    )
+    add_training_precision_option(parser, d.precision)
     parser.add_argument(
         "--max-minutes",
         type=float,

@@ -20,14 +20,18 @@ from collections import defaultdict
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, get_args
+from typing import Any
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from pydantic import BaseModel, ConfigDict, Field, PositiveInt
 
-from detector_service.cpu import RequestedPrecision, training_precision
+from detector_service.cpu import (
+    RequestedPrecision,
+    add_training_precision_option,
+    training_precision,
+)
 from detector_service.crops import (
     CropStageConfig,
     crop_windows,
@@ -357,13 +361,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="most peaks of a frame looked at again, in training and at inference",
     )
     parser.add_argument("--jitter-windows", type=int, default=d.jitter_windows)
-    parser.add_argument(
-        "--precision",
-        choices=get_args(RequestedPrecision),
-        default=d.precision,
-        help="the forward pass in float32 or under bfloat16 autocast; auto: bf16 where the "
-        "CPU has it natively, else fp32",
-    )
+    add_training_precision_option(parser, d.precision)
     parser.add_argument("--max-steps", type=int, default=None)
 
 
