@@ -14,6 +14,9 @@ Prints one JSON object:
 * ``bf16_against_fp32``: the same weights with the convolutions in bfloat16 and in
   float32 (``Detector(precision=)``) at 160x120, in alternating rounds: what the
   CPU's native bfloat16 saves per frame (null, with the reason, on a CPU without it);
+* ``onnxruntime_against_torch``: the same weights in float32 with the compiled graphs
+  run by ONNX Runtime and by PyTorch's TorchScript (``Detector(runtime=)``) at
+  160x120, in alternating rounds: what ``auto``'s choice of ONNX Runtime saves;
 * ``against`` (with ``--against FILE``): a second weights file beside the first at
   160x120, in alternating rounds: what another architecture costs per frame;
 * ``render_mask``: the detector mode's render (RGB and segmentation mask, the drone's
@@ -39,6 +42,7 @@ from __future__ import annotations
 
 import argparse
 import functools
+import importlib.metadata
 import json
 import os
 import platform
@@ -57,6 +61,7 @@ from detector_service.client import DetectorClient
 from detector_service.cpu import BF16_CPU_FLAGS, native_bf16
 from detector_service.local_server import LocalDetectorServer
 from detector_service.model import CenterNet, Detector, load_weights, save_weights
+from detector_service.onnx_graphs import onnxruntime_installed
 from detector_service.settings import DEFAULT_WEIGHTS
 
 SIZES = ((160, 120), (320, 240), (640, 480))
@@ -302,6 +307,14 @@ def vision_loop(url: str, steps: int) -> dict[str, Any]:
     return out
 
 
+def _version(package: str) -> str | None:
+    """``package``'s installed version, None where it is not installed."""
+    try:
+        return importlib.metadata.version(package)
+    except importlib.metadata.PackageNotFoundError:
+        return None
+
+
 def load_or_make(weights: Path | None, scratch: Path) -> tuple[Path, str]:
     """A weights file to bench, and where it came from."""
     if weights is not None:
@@ -344,6 +357,17 @@ def main() -> None:
             if native_bf16()
             else {"skipped": f"this CPU has no native bfloat16 ({' or '.join(BF16_CPU_FLAGS)})"}
         )
+        runtimes = (
+            side_by_side(
+                {
+                    "torch": Detector(model, precision="fp32", runtime="torch"),
+                    "onnxruntime": Detector(model, precision="fp32", runtime="onnxruntime"),
+                },
+                args.budget,
+            )
+            if onnxruntime_installed()
+            else {"skipped": "onnxruntime is not installed"}
+        )
         compared = (
             side_by_side(
                 {"weights": detector, "against": Detector(load_weights(args.against))},
@@ -378,14 +402,17 @@ def main() -> None:
             # The vector unit the kernels run on, and bfloat16: the figures differ by both.
             "cpu_capability": torch.backends.cpu.get_cpu_capability(),
             "native_bf16": native_bf16(),
+            "onnxruntime": _version("onnxruntime"),
         },
         "weights": source,
         "parameters": detector.parameters,
         "inference_precision": detector.precision,
+        "inference_runtime": detector.runtime,
         "in_process_per_frame": local,
         "with_a_drone": drone,
         "compiled_against_eager": compiled,
         "bf16_against_fp32": precisions,
+        "onnxruntime_against_torch": runtimes,
         "http": http,
         "ratios": ratios,
         "target_160x120_ms": TARGET_160_MS,

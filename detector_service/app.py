@@ -60,7 +60,11 @@ def create_app(
     settings = settings or DetectorServerSettings()
     torch.set_num_threads(settings.torch_threads)
     service = service or DetectorService.from_file(
-        settings.weights, settings.edge_head, settings.crop_stage, settings.precision
+        settings.weights,
+        settings.edge_head,
+        settings.crop_stage,
+        settings.precision,
+        settings.runtime,
     )
     app = Flask("chaser_detector")
     app.config["MAX_CONTENT_LENGTH"] = settings.max_body_bytes

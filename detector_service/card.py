@@ -41,6 +41,7 @@ from detector_service.model import (
     save_weights,
     weights_extra,
 )
+from detector_service.onnx_graphs import onnxruntime_installed
 from detector_service.settings import DEFAULT_WEIGHTS
 from shared_schemas.config import OracleNoise
 
@@ -93,7 +94,7 @@ def threshold_sweep(
     The most confident box does not depend on the threshold, only whether it passes;
     so one decode at the lowest threshold tells every row.
     """
-    detector = Detector(load_weights(weights), precision="fp32")
+    detector = Detector(load_weights(weights), precision="fp32", runtime="torch")
     split_data = YoloDataset(data, split)
     lowest = min(thresholds)
     hits: list[tuple[float, bool]] = []  # (top confidence, top box hits), visible frames
@@ -200,7 +201,7 @@ def make_card(
     alarms = next(row["false_alarm_rate"] for row in rule_sweep if row["threshold"] == chosen)
     model = load_weights(weights)
     extra = weights_extra(weights)
-    evaluation = evaluate(weights, data, "test", precision="fp32")
+    evaluation = evaluate(weights, data, "test", precision="fp32", runtime="torch")
     frames = drone_frames(data)
     return {
         "weights": weights.name,
@@ -226,10 +227,14 @@ def make_card(
         "threshold_sweep_val": sweep,
         **({"threshold_sweep_calib": rule_sweep} if rule_split == "calib" else {}),
         "inference_precision": "fp32",
+        "inference_runtime": "torch",
         "test": evaluation,
         **_without_second_stage(weights, data, model, frames),
-        "latency_ms_one_thread": latency_ms(Detector(model, precision="fp32"), frames=frames),
+        "latency_ms_one_thread": latency_ms(
+            Detector(model, precision="fp32", runtime="torch"), frames=frames
+        ),
         **_in_bf16(weights, data, model, frames),
+        **_on_onnxruntime(weights, data, model, frames),
         "oracle_noise": oracle_noise(evaluation).model_dump(mode="json"),
     }
 
@@ -266,12 +271,16 @@ def _without_second_stage(
     ``--no-crop-stage`` trades for its lower latency (at the weights' threshold)."""
     if model.refine is not None:
         name = "edge_head"
-        evaluation = evaluate(weights, data, "test", edge_head=False, precision="fp32")
-        detector = Detector(model, refine=False, precision="fp32")
+        evaluation = evaluate(
+            weights, data, "test", edge_head=False, precision="fp32", runtime="torch"
+        )
+        detector = Detector(model, refine=False, precision="fp32", runtime="torch")
     elif model.crops is not None:
         name = "crop_stage"
-        evaluation = evaluate(weights, data, "test", crop_stage=False, precision="fp32")
-        detector = Detector(model, crop_stage=False, precision="fp32")
+        evaluation = evaluate(
+            weights, data, "test", crop_stage=False, precision="fp32", runtime="torch"
+        )
+        detector = Detector(model, crop_stage=False, precision="fp32", runtime="torch")
     else:
         return {}
     return {
@@ -292,6 +301,22 @@ def _in_bf16(
     return {
         "test_bf16": _headline(evaluation),
         "latency_ms_one_thread_bf16": latency_ms(Detector(model, precision="bf16"), frames=frames),
+    }
+
+
+def _on_onnxruntime(
+    weights: Path, data: Path, model: CenterNet, frames: dict[tuple[int, int], np.ndarray]
+) -> dict[str, Any]:
+    """The test split and the latency in float32 on ONNX Runtime, at the same threshold:
+    what ``auto`` serves on a CPU without native bfloat16 (``onnx_graphs``). The card's
+    own figures are PyTorch's graphs, the reference arithmetic on every install."""
+    if not onnxruntime_installed():
+        return {"test_onnxruntime": None, "latency_ms_one_thread_onnxruntime": None}
+    evaluation = evaluate(weights, data, "test", precision="fp32", runtime="onnxruntime")
+    detector = Detector(model, precision="fp32", runtime="onnxruntime")
+    return {
+        "test_onnxruntime": _headline(evaluation),
+        "latency_ms_one_thread_onnxruntime": latency_ms(detector, frames=frames),
     }
 
 

@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import get_args
 
 from detector_service.cpu import RequestedPrecision
+from shared_schemas.detector import RequestedRuntime
 
 
 def add_commands(subparsers: argparse._SubParsersAction) -> None:
@@ -103,6 +104,12 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
         help="the convolutions' arithmetic (default auto: bf16 where the CPU has it "
         "natively, else fp32; CHASER_DETECTOR_PRECISION)",
     )
+    serve.add_argument(
+        "--runtime",
+        choices=get_args(RequestedRuntime),
+        help="what runs the compiled graphs (default auto: onnxruntime in fp32 where it is "
+        "installed, else torch; CHASER_DETECTOR_RUNTIME)",
+    )
     serve.set_defaults(func=_serve)
 
     openapi = sub.add_parser("openapi", help="print the service's OpenAPI document")
@@ -143,6 +150,7 @@ def _serve(args: argparse.Namespace) -> int:
     from pydantic import ValidationError
 
     from detector_service.model import WeightsError
+    from detector_service.onnx_graphs import RuntimeUnavailable
     from detector_service.serve import serve
     from detector_service.settings import DetectorServerSettings
 
@@ -161,13 +169,14 @@ def _serve(args: argparse.Namespace) -> int:
         "edge_head": args.edge_head,
         "crop_stage": args.crop_stage,
         "precision": args.precision,
+        "runtime": args.runtime,
     }
     try:
         settings = DetectorServerSettings.from_env(
             {k: v for k, v in flags.items() if v is not None}
         )
         serve(settings)
-    except (ValidationError, WeightsError) as exc:
+    except (ValidationError, WeightsError, RuntimeUnavailable) as exc:
         print(f"chaser detector serve: {exc}", file=sys.stderr)
         return 2
     return 0

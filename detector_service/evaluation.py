@@ -23,8 +23,10 @@ import torch
 from detector_service.cpu import RequestedPrecision
 from detector_service.data import YoloDataset
 from detector_service.model import Detection, Detector, DetectorError, load_weights
+from detector_service.onnx_graphs import RuntimeUnavailable
 from detector_service.refine import Box
 from detector_service.settings import DEFAULT_WEIGHTS
+from shared_schemas.detector import RequestedRuntime
 
 DISTANCE_BUCKETS: tuple[tuple[str, float, float], ...] = (
     ("0-10m", 0.0, 10.0),
@@ -210,11 +212,13 @@ def evaluate(
     edge_head: bool = True,
     crop_stage: bool = True,
     precision: RequestedPrecision = "auto",
+    runtime: RequestedRuntime = "auto",
 ) -> dict[str, Any]:
     """Precision, recall, mean IoU and detection rate on one split, with breakdowns
     (the boxes snapped by the weights' edge head unless ``edge_head`` is False, and
     looked at again by their crop stage unless ``crop_stage`` is False), in
-    ``precision``'s arithmetic (``Detector``; ``inference_precision`` says which ran).
+    ``precision``'s arithmetic on ``runtime`` (``Detector``; ``inference_precision``
+    and ``inference_runtime`` say which ran).
 
     * precision / recall: every detection above the threshold, greedily matched at
       IoU >= 0.5 (a split with no detections has precision ``None``);
@@ -241,7 +245,11 @@ def evaluate(
     root = Path(dataset_dir)
     data = YoloDataset(root, split)
     detector = Detector(
-        load_weights(weights), refine=edge_head, crop_stage=crop_stage, precision=precision
+        load_weights(weights),
+        refine=edge_head,
+        crop_stage=crop_stage,
+        precision=precision,
+        runtime=runtime,
     )
     overall = _Tally()
     by_distance = {name: _Tally() for name, _, _ in DISTANCE_BUCKETS}
@@ -305,6 +313,7 @@ def evaluate(
         },
         "ms_per_frame": round(1000 * seconds / max(len(data), 1), 3),
         "inference_precision": detector.precision,
+        "inference_runtime": detector.runtime,
     }
 
 
@@ -337,6 +346,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default="auto",
         help="the convolutions' arithmetic (default auto: bf16 where the CPU has it natively)",
     )
+    parser.add_argument(
+        "--runtime",
+        choices=get_args(RequestedRuntime),
+        default="auto",
+        help="what runs the compiled graphs (default auto: onnxruntime in float32 where it "
+        "is installed, else torch)",
+    )
     parser.add_argument("--out", type=Path, default=None, help="also write the JSON here")
 
 
@@ -357,8 +373,10 @@ def run(args: argparse.Namespace) -> int:
                 args.edge_head,
                 args.crop_stage,
                 args.precision,
+                args.runtime,
             )
-        except DetectorError as exc:  # unreadable weights, a split that is not there
+        # unreadable weights, a split that is not there, onnxruntime where it cannot run
+        except (DetectorError, RuntimeUnavailable) as exc:
             problem = str(exc)
     if problem is not None:
         print(f"chaser detector evaluate: {problem}", file=sys.stderr)

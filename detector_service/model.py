@@ -41,8 +41,9 @@ from detector_service.crops import (
     log_scales,
     peak_windows_geometry,
 )
+from detector_service.onnx_graphs import OnnxGraph, export_graph, resolve_runtime
 from detector_service.refine import box_from_logits, crop_window, window_origin
-from shared_schemas.detector import Precision
+from shared_schemas.detector import Precision, RequestedRuntime, Runtime
 
 WEIGHTS_FORMAT = "chaser-detector/1"
 PAD_MULTIPLE = 16
@@ -372,6 +373,10 @@ def compile_crop_stage(
         return torch.jit.freeze(torch.jit.trace(channels_last, (windows, scales)))
 
 
+Graph = torch.jit.ScriptModule | OnnxGraph
+"""A compiled graph of either runtime: both are called with torch tensors."""
+
+
 class _Peaks(nn.Module):
     """A model whose outputs are its ``peak_tensors``: what ``compile_for_inference``
     traces, and what ``Detector`` runs eagerly for sizes without a graph."""
@@ -506,6 +511,11 @@ class Detector:
     on the dev machine both stages took 0.58-0.79 times float32's time with the same
     detection rate on the card's test split to one drone; the weights stay float32 on
     disk and the boxes and confidences come out as float32 either way.
+
+    ``runtime`` is what runs the compiled graphs: ``auto`` (the default) exports them
+    to ONNX Runtime in float32 where it is installed (``detector_service.onnx_graphs``:
+    0.56-0.63 times the TorchScript graphs' time on one core of an AVX2 CPU), and
+    keeps TorchScript in bfloat16.
     """
 
     def __init__(
@@ -515,9 +525,13 @@ class Detector:
         compiled: bool = True,
         crop_stage: bool = True,
         precision: RequestedPrecision = "auto",
+        runtime: RequestedRuntime = "auto",
     ) -> None:
         self.precision: Precision = resolve_precision(precision)
         """The convolutions' arithmetic, ``auto`` made definite for this CPU."""
+        self.runtime: Runtime = resolve_runtime(runtime, self.precision, compiled)
+        """What runs the compiled graphs, ``auto`` made definite (``RuntimeUnavailable``
+        where one asked for by name cannot run here)."""
         folded = fold_batchnorm(model)
         self.model = folded.to(torch.bfloat16) if self.precision == "bf16" else folded
         self.config = model.config
@@ -536,9 +550,9 @@ class Detector:
         self.compiled = compiled
         self.eager = _Peaks(self.model).eval()
         """``peak_tensors`` of the folded model, eagerly: the forward every graph traces."""
-        self.graphs: dict[tuple[int, int], torch.jit.ScriptModule] = {}
+        self.graphs: dict[tuple[int, int], Graph] = {}
         """The compiled graph of each frame size (height, width) seen so far."""
-        self.crop_graph: torch.jit.ScriptModule | None = None
+        self.crop_graph: Graph | None = None
         """The crop stage's compiled graph, once a window has been looked at."""
         self.parameters = count_parameters(model)
         """Of the trained model (folding drops the BatchNorm parameters)."""
@@ -578,7 +592,12 @@ class Detector:
         size = (int(batch.shape[2]), int(batch.shape[3]))
         graph = self.graphs.get(size)
         if graph is None and self.compiled and len(self.graphs) < COMPILED_SIZES:
-            graph = self.graphs[size] = compile_for_inference(self.model, batch[:1])
+            example = batch[:1]
+            graph = self.graphs[size] = (
+                export_graph(_Peaks(self.model), (example,), ("images",), ("scores", "boxes"))
+                if self.runtime == "onnxruntime"
+                else compile_for_inference(self.model, example)
+            )
         scores, boxes = (self.eager if graph is None else graph)(batch)
         return scores, boxes
 
@@ -643,7 +662,11 @@ class Detector:
         pixels = torch.from_numpy(np.concatenate(windows)).permute(0, 3, 1, 2)
         scales = torch.from_numpy(log_scales(side_all, stage.window))
         if self.crop_graph is None and self.compiled:
-            self.crop_graph = compile_crop_stage(crops, pixels, scales)
+            self.crop_graph = (
+                export_graph(crops, (pixels, scales), ("windows", "scales"), ("out",))
+                if self.runtime == "onnxruntime"
+                else compile_crop_stage(crops, pixels, scales)
+            )
         out = (crops if self.crop_graph is None else self.crop_graph)(pixels, scales)
         out = out.float().numpy()
         second = 1.0 / (1.0 + np.exp(-out[:, 0].astype(np.float64)))

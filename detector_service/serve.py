@@ -21,7 +21,9 @@ from functools import partial
 from flask import Flask
 from granian.server import MPServer
 
+from detector_service.cpu import resolve_precision
 from detector_service.model import load_weights
+from detector_service.onnx_graphs import resolve_runtime
 from detector_service.settings import DetectorServerSettings
 from shared_schemas.serving import granian_server, run
 
@@ -41,10 +43,13 @@ def server(settings: DetectorServerSettings) -> tuple[MPServer, Callable[[], Fla
 
 
 def serve(settings: DetectorServerSettings) -> None:
-    """Check the weights load, then run until SIGINT/SIGTERM.
+    """Check the weights load and the runtime can run them, then run until
+    SIGINT/SIGTERM.
 
-    The check runs here, before any worker starts, so a missing or foreign weights
-    file is one clear ``WeightsError`` rather than every worker failing to boot.
+    The checks run here, before any worker starts, so a missing or foreign weights
+    file is one clear ``WeightsError``, and ``--runtime onnxruntime`` where it cannot
+    run one clear ``RuntimeUnavailable``, rather than every worker failing to boot.
     """
     load_weights(settings.weights)
+    resolve_runtime(settings.runtime, resolve_precision(settings.precision), compiled=True)
     run(*server(settings))

@@ -15,7 +15,7 @@ import numpy as np
 
 from detector_service.cpu import RequestedPrecision
 from detector_service.model import Detection, Detector, load_weights
-from shared_schemas.detector import DetectedBox, DetectResponse, ModelInfo
+from shared_schemas.detector import DetectedBox, DetectResponse, ModelInfo, RequestedRuntime
 
 
 def clip(detections: list[Detection], width: int, height: int) -> list[DetectedBox]:
@@ -51,6 +51,7 @@ class DetectorService:
             edge_head=detector.refine,
             crop_stage=detector.crop_stage,
             precision=detector.precision,
+            runtime=detector.runtime,
         )
 
     @classmethod
@@ -60,10 +61,16 @@ class DetectorService:
         edge_head: bool = True,
         crop_stage: bool = True,
         precision: RequestedPrecision = "auto",
+        runtime: RequestedRuntime = "auto",
     ) -> DetectorService:
-        """Load ``path`` (``WeightsError`` if it is missing or not a weights file)."""
+        """Load ``path`` (``WeightsError`` if it is missing or not a weights file;
+        ``RuntimeUnavailable`` for a runtime asked for by name that cannot run here)."""
         detector = Detector(
-            load_weights(path), refine=edge_head, crop_stage=crop_stage, precision=precision
+            load_weights(path),
+            refine=edge_head,
+            crop_stage=crop_stage,
+            precision=precision,
+            runtime=runtime,
         )
         digest = hashlib.sha256(path.read_bytes()).hexdigest()
         return cls(detector, path.name, digest)

@@ -13,6 +13,7 @@ from pydantic import ConfigDict, Field, SecretStr
 
 from detector_service.cpu import RequestedPrecision
 from shared_schemas.auth import TOKEN_ENV
+from shared_schemas.detector import RequestedRuntime
 from shared_schemas.env_settings import EnvSettings
 
 DEFAULT_PORT = 8200
@@ -72,4 +73,10 @@ class DetectorServerSettings(EnvSettings):
         description="the convolutions' arithmetic: auto is bf16 where the CPU has it natively "
         "(avx512_bf16 or amx_bf16; 0.58-0.79x float32's time, the same detection rate), "
         "else fp32",
+    )
+    runtime: RequestedRuntime = Field(
+        "auto",
+        description="what runs the compiled graphs: auto is onnxruntime in fp32 where it is "
+        "installed (0.56-0.63x the TorchScript graphs' time on one AVX2 core, the same "
+        "boxes), else torch",
     )

@@ -87,6 +87,13 @@ class BatchDetectResponse(WireModel):
 Precision = Literal["fp32", "bf16"]
 """The arithmetic a detector's convolutions run in (``detector_service.cpu`` picks it)."""
 
+Runtime = Literal["torch", "onnxruntime"]
+"""What runs a detector's compiled graphs (``detector_service.onnx_graphs`` picks it)."""
+
+RequestedRuntime = Literal["auto", "torch", "onnxruntime"]
+"""What a caller asks for: ``auto`` is ONNX Runtime for float32 where it is installed,
+else PyTorch's TorchScript graphs."""
+
 
 class ModelInfo(WireModel):
     name: str
@@ -107,6 +114,11 @@ class ModelInfo(WireModel):
     precision: Precision = Field(
         "fp32",
         description="the arithmetic the convolutions run in: bf16 where the CPU has it natively",
+    )
+    runtime: Runtime = Field(
+        "torch",
+        description="what runs the compiled graphs: onnxruntime for float32 where it is "
+        "installed (faster on one core), else PyTorch's TorchScript",
     )
 
 

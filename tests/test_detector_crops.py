@@ -35,6 +35,7 @@ from detector_service.model import (
 from detector_service.service import DetectorService
 from detector_service.settings import DEFAULT_WEIGHTS, DetectorServerSettings
 from detector_service.train_crops import TrainCropsConfig, peak_windows, train_crops
+from shared_schemas.detector import Runtime
 
 
 def _frame_with_square(x0: int, y0: int, x1: int, y1: int) -> np.ndarray:
@@ -223,10 +224,11 @@ def test_the_service_runs_in_the_precision_it_is_told_and_says_so(
         DetectorServerSettings.from_env({})
 
 
-def test_the_crop_stage_compiles_once_for_any_window_count() -> None:
+@pytest.mark.parametrize("runtime", ["torch", "onnxruntime"])
+def test_the_crop_stage_compiles_once_for_any_window_count(runtime: Runtime) -> None:
     model = load_weights(DEFAULT_WEIGHTS)
     assert model.crops is not None  # the shipped weights have a crop stage
-    compiled = Detector(model, precision="fp32")
+    compiled = Detector(model, precision="fp32", runtime=runtime)
     eager = Detector(model, compiled=False, precision="fp32")
     rng = np.random.default_rng(7)
     noise = [rng.integers(0, 256, (120, 160, 3), dtype=np.uint8) for _ in range(3)]
@@ -319,6 +321,11 @@ def test_train_crops_keeps_the_first_stage_and_adds_the_second(
         assert sum(bf16.values()) == sum(fp32.values()) > 0  # the same frames
     else:
         assert card["test_bf16"] is None and card["latency_ms_one_thread_bf16"] is None
+    # PyTorch's graphs, and ONNX Runtime's beside them (what auto serves in float32).
+    assert card["inference_runtime"] == card["test"]["inference_runtime"] == "torch"
+    assert set(card["latency_ms_one_thread_onnxruntime"]) == set(card["latency_ms_one_thread"])
+    onnx, reference = card["test_onnxruntime"]["misses"], card["test"]["misses"]
+    assert sum(onnx.values()) == sum(reference.values()) > 0  # the same frames
     with pytest.raises(DetectorError, match="one-stage"):
         train_crops(config.model_copy(update={"weights": out, "out": tmp_path / "x.pt"}))
     more_peaks = config.stage.model_copy(update={"top_k": 11})  # the first stage decodes 10

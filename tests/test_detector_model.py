@@ -47,6 +47,7 @@ from detector_service.settings import DEFAULT_WEIGHTS
 from detector_service.train import TrainDetectorConfig, _seed_worker, train
 from detector_service.train import main as train_main
 from shared_schemas.config import OracleNoise
+from shared_schemas.detector import Runtime
 
 
 @pytest.fixture(scope="module")
@@ -374,6 +375,8 @@ def test_the_evaluate_command_prints_and_writes_the_report(
     assert "nope.jsonl: missing" in capsys.readouterr().err
     assert evaluate_main([*args[:2], "--weights", str(tmp_path / "none.pt")]) == 2
     assert "no such weights file" in capsys.readouterr().err
+    assert evaluate_main([*args[:2], "--runtime", "onnxruntime", "--precision", "bf16"]) == 2
+    assert "runtime onnxruntime runs float32 only" in capsys.readouterr().err
 
 
 def test_box_contrast_tells_a_drone_from_noise() -> None:
@@ -479,11 +482,13 @@ def test_batchnorm_folding_keeps_the_outputs() -> None:
         assert torch.allclose(model(images), folded(images), atol=1e-4)
 
 
+@pytest.mark.parametrize("runtime", ["torch", "onnxruntime"])
 def test_compiled_graphs_give_the_eager_boxes_per_frame_size(
-    monkeypatch: pytest.MonkeyPatch,
+    monkeypatch: pytest.MonkeyPatch, runtime: Runtime
 ) -> None:
     model = load_weights(DEFAULT_WEIGHTS)
-    compiled, eager = Detector(model), Detector(model, compiled=False)
+    compiled = Detector(model, precision="fp32", runtime=runtime)
+    eager = Detector(model, compiled=False, precision="fp32")
     rng = np.random.default_rng(4)
     monkeypatch.setattr(model_module, "COMPILED_SIZES", 3)
     sizes = [(120, 160), (100, 150), (240, 320), (60, 80)]  # 100x150 pads to 112x160
@@ -499,16 +504,19 @@ def test_compiled_graphs_give_the_eager_boxes_per_frame_size(
             for a, b in zip(
                 (d for ds in mine for d in ds), (d for ds in theirs for d in ds), strict=True
             ):
-                assert a.box() == pytest.approx(b.box(), abs=1e-3)
+                # a float's order of sums: 1e-5 of a noise frame's boxes of up to 256 px
+                assert a.box() == pytest.approx(b.box(), abs=1e-3, rel=1e-4)
                 assert a.confidence == pytest.approx(b.confidence, abs=1e-5)
     assert list(compiled.graphs) == sizes[:3]  # the fourth size ran eagerly
     assert not eager.graphs
 
 
-def test_a_stride_2_model_compiles_to_its_eager_boxes() -> None:
+@pytest.mark.parametrize("runtime", ["torch", "onnxruntime"])
+def test_a_stride_2_model_compiles_to_its_eager_boxes(runtime: Runtime) -> None:
     torch.manual_seed(3)
     model = CenterNet(DetectorConfig(stride=2)).eval()
-    compiled, eager = Detector(model), Detector(model, compiled=False)
+    compiled = Detector(model, precision="fp32", runtime=runtime)
+    eager = Detector(model, compiled=False, precision="fp32")
     frame = np.random.default_rng(5).integers(0, 256, (120, 160, 3), dtype=np.uint8)
     mine, theirs = compiled.detect(frame, 0.0), eager.detect(frame, 0.0)
     assert len(mine) == len(theirs) == model.config.top_k

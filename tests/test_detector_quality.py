@@ -214,6 +214,22 @@ def test_bfloat16_boxes_the_drones_float32_boxes(fresh_frames: Path) -> None:
     assert abs(alarms[0] - alarms[1]) <= 1, alarms
 
 
+def test_onnxruntime_boxes_the_drones_torch_boxes(fresh_frames: Path) -> None:
+    """``auto`` runs float32 on ONNX Runtime where it is installed; on the same fresh
+    frames it must find what PyTorch's graphs find (on the card's test split: the same
+    1 582 drones and misses, the mean IoU equal to 1e-5)."""
+    mine = evaluate(
+        DEFAULT_WEIGHTS, fresh_frames, "test", 1, precision="fp32", runtime="onnxruntime"
+    )
+    theirs = evaluate(DEFAULT_WEIGHTS, fresh_frames, "test", 1, precision="fp32", runtime="torch")
+    assert (mine["inference_runtime"], theirs["inference_runtime"]) == ("onnxruntime", "torch")
+    assert sum(abs(mine["misses"][k] - theirs["misses"][k]) for k in mine["misses"]) <= 2
+    assert mine["mean_iou"] == pytest.approx(theirs["mean_iou"], abs=1e-3)
+    empty = mine["negative_frames"]
+    alarms = [round(r["negative_false_alarm_rate"] * empty) for r in (mine, theirs)]
+    assert abs(alarms[0] - alarms[1]) <= 1, alarms
+
+
 def test_measured_oracle_noise_is_the_cards(card: dict) -> None:
     noise = detector_noise()
     assert noise == oracle_noise(card["test"])

@@ -63,6 +63,10 @@ SERVER_ARGS = [
     # the shipped weights in ``auto``).
     "--precision",
     "fp32",
+    # ONNX Runtime in the workers, PyTorch in the reference detector (``detector``):
+    # the answers compared to 1e-4 are the two runtimes' as well.
+    "--runtime",
+    "onnxruntime",
     "--max-body",
     str(MAX_BODY),
     "--max-pixels",
@@ -169,7 +173,7 @@ def weights(fresh_weights: Path) -> Path:
 
 @pytest.fixture(scope="module")
 def detector(weights: Path) -> Detector:
-    return Detector(load_weights(weights), precision="fp32")  # as SERVER_ARGS serve
+    return Detector(load_weights(weights), precision="fp32", runtime="torch")
 
 
 @pytest.fixture(scope="module")
@@ -217,6 +221,7 @@ def test_info_describes_model_limits_and_worker(server: LocalDetectorServer, wei
     assert info["model"]["edge_head"] is False  # these weights have none
     assert info["model"]["crop_stage"] is False
     assert info["model"]["precision"] == "fp32"  # --precision fp32 reached the worker
+    assert info["model"]["runtime"] == "onnxruntime"  # and --runtime
     assert set(info["input_types"]) == {"image/png", "image/jpeg", RAW, "image/x-raw-rgb"}
     assert info["limits"] == {
         "max_body_bytes": MAX_BODY,
