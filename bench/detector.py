@@ -9,8 +9,8 @@ Prints one JSON object:
   second stage (edge head or crop stage) on and off, in alternating rounds: what it
   costs per frame;
 * ``compiled_against_eager``: the same weights with and without the compiled graphs
-  (``detector_service.model.compile_for_inference``) at 160x120, in alternating
-  rounds: what compiling saves per frame;
+  (the default runtime's: ``inference_runtime``) at 160x120, in alternating rounds:
+  what compiling saves per frame;
 * ``bf16_against_fp32``: the same weights with the convolutions in bfloat16 and in
   float32 (``Detector(precision=)``) at 160x120, in alternating rounds: what the
   CPU's native bfloat16 saves per frame (null, with the reason, on a CPU without it);
