@@ -66,6 +66,7 @@ def create_app(
         settings.precision,
         settings.runtime,
     )
+    service.detector.warm_up(*service.model_info.train_size)  # before the first request
     app = Flask("chaser_detector")
     app.config["MAX_CONTENT_LENGTH"] = settings.max_body_bytes
     app.extensions["chaser_detector"] = service

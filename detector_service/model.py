@@ -22,6 +22,7 @@ from __future__ import annotations
 import copy
 import math
 import os
+import threading
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -251,7 +252,8 @@ class CenterNet(nn.Module):
         height, width = images.shape[2], images.shape[3]
         dtype = next(self.parameters()).dtype  # float32, or bfloat16 (``Detector``)
         x = images.to(dtype) * (1.0 / 127.5) - 1.0
-        pad_h, pad_w = -height % PAD_MULTIPLE, -width % PAD_MULTIPLE
+        pad_h = (PAD_MULTIPLE - height % PAD_MULTIPLE) % PAD_MULTIPLE  # positive operands
+        pad_w = (PAD_MULTIPLE - width % PAD_MULTIPLE) % PAD_MULTIPLE  # (see below)
         if pad_h or pad_w:
             x = F.pad(x, (0, pad_w, 0, pad_h))  # 0 is mid-grey after normalising
         f2 = self.stage2(x)
@@ -266,12 +268,15 @@ class CenterNet(nn.Module):
         out = torch.cat([self.heat(y), self.regress(y)], dim=1)
         stride = self.config.stride
         # All cropped to the image's own size (views, no copies): beyond it a window
-        # reads zeros, on every side alike, not the padding to a multiple of 16.
+        # reads zeros, on every side alike, not the padding to a multiple of 16. The
+        # ceiling divisions add before dividing, so that an exported graph, whose
+        # integer division truncates, crops as Python's floor division does.
+        rows, cols = (height + stride - 1) // stride, (width + stride - 1) // stride
         return Features(
-            out[:, :, : -(-height // stride), : -(-width // stride)],
+            out[:, :, :rows, :cols],
             x[:, :, :height, :width],
-            f2[:, :, : -(-height // 2), : -(-width // 2)],
-            y[:, :, : -(-height // stride), : -(-width // stride)],
+            f2[:, :, : (height + 1) // 2, : (width + 1) // 2],
+            y[:, :, :rows, :cols],
         )
 
     def refine_logits(
@@ -554,12 +559,23 @@ class Detector:
         """The compiled graph of each frame size (height, width) seen so far."""
         self.crop_graph: Graph | None = None
         """The crop stage's compiled graph, once a window has been looked at."""
+        self._compiling = threading.Lock()
+        """Held while a graph is made: the service's threads share one ``Detector``,
+        and each graph is made once."""
         self.parameters = count_parameters(model)
         """Of the trained model (folding drops the BatchNorm parameters)."""
 
     @classmethod
     def from_file(cls, path: Path | str) -> Detector:
         return cls(load_weights(path))
+
+    def warm_up(self, width: int, height: int) -> None:
+        """Make the graphs a ``width`` x ``height`` frame needs, the crop stage's too, now
+        rather than on the first frame: exporting them to ONNX Runtime takes up to a
+        second on the first graph of a process, a long first request for a client with
+        a timeout."""
+        grey = np.full((height, width, 3), 128, dtype=np.uint8)
+        self.detect(grey, threshold=1e-6)  # every peak over 1e-12: every window is looked at
 
     def detect(self, image_rgb: np.ndarray, threshold: float | None = None) -> list[Detection]:
         return self.detect_batch([image_rgb], threshold)[0]
@@ -592,14 +608,19 @@ class Detector:
         size = (int(batch.shape[2]), int(batch.shape[3]))
         graph = self.graphs.get(size)
         if graph is None and self.compiled and len(self.graphs) < COMPILED_SIZES:
-            example = batch[:1]
-            graph = self.graphs[size] = (
-                export_graph(_Peaks(self.model), (example,), ("images",), ("scores", "boxes"))
-                if self.runtime == "onnxruntime"
-                else compile_for_inference(self.model, example)
-            )
+            with self._compiling:
+                graph = self.graphs.get(size)  # another thread may have made it
+                if graph is None and len(self.graphs) < COMPILED_SIZES:
+                    graph = self.graphs[size] = self._first_stage_graph(batch[:1])
         scores, boxes = (self.eager if graph is None else graph)(batch)
         return scores, boxes
+
+    def _first_stage_graph(self, example: torch.Tensor) -> Graph:
+        """The first stage and its decoding compiled for frames of ``example``'s size,
+        in this detector's runtime."""
+        if self.runtime == "onnxruntime":
+            return export_graph(_Peaks(self.model), (example,), ("images",), ("scores", "boxes"))
+        return compile_for_inference(self.model, example)
 
     def _refined(
         self, features: Features, found: list[list[Detection]], width: int, height: int
@@ -662,11 +683,13 @@ class Detector:
         pixels = torch.from_numpy(np.concatenate(windows)).permute(0, 3, 1, 2)
         scales = torch.from_numpy(log_scales(side_all, stage.window))
         if self.crop_graph is None and self.compiled:
-            self.crop_graph = (
-                export_graph(crops, (pixels, scales), ("windows", "scales"), ("out",))
-                if self.runtime == "onnxruntime"
-                else compile_crop_stage(crops, pixels, scales)
-            )
+            with self._compiling:
+                if self.crop_graph is None:  # another thread may have made it
+                    self.crop_graph = (
+                        export_graph(crops, (pixels, scales), ("windows", "scales"), ("out",))
+                        if self.runtime == "onnxruntime"
+                        else compile_crop_stage(crops, pixels, scales)
+                    )
         out = (crops if self.crop_graph is None else self.crop_graph)(pixels, scales)
         out = out.float().numpy()
         second = 1.0 / (1.0 + np.exp(-out[:, 0].astype(np.float64)))

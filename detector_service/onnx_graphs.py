@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import importlib.util
 import io
+import threading
 import warnings
 from typing import Any
 
@@ -30,6 +31,11 @@ from shared_schemas.detector import Precision, RequestedRuntime, Runtime
 
 OPSET = 17
 """The ONNX operator set the graphs are exported at (ONNX Runtime 1.14 and later)."""
+
+
+_EXPORTING = threading.Lock()
+"""``torch.onnx.export`` keeps its state in module globals: one export at a time in a
+process (four threads exporting at once failed ``GLOBALS.in_onnx_export``)."""
 
 
 class RuntimeUnavailable(Exception):
@@ -113,7 +119,7 @@ def export_graph(
     and compiles for far longer.
     """
     buffer = io.BytesIO()
-    with warnings.catch_warnings():
+    with _EXPORTING, warnings.catch_warnings():
         warnings.simplefilter("ignore", torch.jit.TracerWarning)  # the size checks, fixed
         warnings.simplefilter("ignore", DeprecationWarning)  # the TorchScript exporter
         warnings.simplefilter("ignore", FutureWarning)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+import threading
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -14,8 +15,13 @@ import torch
 from pydantic import ValidationError
 
 from detector_service import onnx_graphs
-from detector_service.model import Detection, Detector, load_weights
-from detector_service.onnx_graphs import OnnxGraph, RuntimeUnavailable, resolve_runtime
+from detector_service.model import Detection, Detector, fold_batchnorm, load_weights
+from detector_service.onnx_graphs import (
+    OnnxGraph,
+    RuntimeUnavailable,
+    export_graph,
+    resolve_runtime,
+)
 from detector_service.service import DetectorService
 from detector_service.settings import DEFAULT_WEIGHTS, DetectorServerSettings
 from shared_schemas.config import EnvConfig
@@ -96,15 +102,52 @@ def test_a_graph_takes_the_thread_count_torch_has_when_it_is_made() -> None:
 
 
 def test_threads_sharing_one_detector_get_each_their_own_answer() -> None:
-    detector = Detector(load_weights(DEFAULT_WEIGHTS), precision="fp32", runtime="onnxruntime")
+    """The service's threads share one ``Detector`` from its first request on: the
+    graphs they need are made once, one export at a time (``torch.onnx.export`` keeps
+    its state in globals, and four threads exporting at once failed)."""
+    model = load_weights(DEFAULT_WEIGHTS)
+    shared = Detector(model, precision="fp32", runtime="onnxruntime")
     rng = np.random.default_rng(9)
-    frames = [rng.integers(0, 256, (120, 160, 3), dtype=np.uint8) for _ in range(4)]
-    frames.append(_rendered(160, 120, 3))
-    alone = [detector.detect(f, threshold=0.01) for f in frames]
+    sizes = ((120, 160), (240, 320), (100, 150))
+    frames = [rng.integers(0, 256, (*size, 3), dtype=np.uint8) for _ in (0, 1) for size in sizes]
+    frames.insert(3, _rendered(160, 120, 3))  # the first four: three sizes and a drone
+    start = threading.Barrier(4)
+
+    def first_use(frame: np.ndarray) -> list[Detection]:
+        start.wait(timeout=60)  # the four set off together
+        return shared.detect(frame, threshold=0.01)
+
     with ThreadPoolExecutor(max_workers=4) as pool:
-        shared = list(pool.map(lambda f: detector.detect(f, threshold=0.01), frames * 6))
-    for k, boxes in enumerate(shared):
-        _assert_same(boxes, alone[k % len(frames)])
+        answers = list(pool.map(first_use, frames[:4]))
+        answers += pool.map(lambda f: shared.detect(f, threshold=0.01), frames[4:] * 4)
+    order = frames[:4] + frames[4:] * 4
+    alone = Detector(model, precision="fp32", runtime="onnxruntime")
+    for frame, boxes in zip(order, answers, strict=True):
+        _assert_same(boxes, alone.detect(frame, threshold=0.01))
+    assert sorted(shared.graphs) == sorted(sizes)
+    assert all(isinstance(g, OnnxGraph) for g in shared.graphs.values())
+
+
+@pytest.mark.parametrize(("height", "width"), [(1, 1), (2, 3), (5, 7), (100, 150), (121, 161)])
+def test_an_exported_first_stage_crops_its_output_as_the_model_does(
+    height: int, width: int
+) -> None:
+    """The model crops its output to the frame's ceil(H/4) x ceil(W/4) cells; an
+    exported graph's integer division truncates, so a ceiling written as a floor of
+    negatives cropped a cell short (none at all under 4 px, where ONNX Runtime then
+    failed on the empty map)."""
+    model = fold_batchnorm(load_weights(DEFAULT_WEIGHTS))
+    frames = torch.from_numpy(
+        np.random.default_rng(height).integers(0, 256, (2, height, width, 3), dtype=np.uint8)
+    ).permute(0, 3, 1, 2)
+    graph = export_graph(model, (frames,), ("images",), ("outputs",))
+    with torch.inference_mode():
+        expected = model(frames)
+    got = graph(frames)
+    stride = model.config.stride
+    assert tuple(got.shape) == tuple(expected.shape)
+    assert tuple(got.shape[2:]) == (-(-height // stride), -(-width // stride))
+    assert torch.allclose(got, expected, atol=1e-4)
 
 
 def test_the_service_says_its_runtime_and_refuses_one_that_cannot_run(
@@ -131,3 +174,14 @@ def test_the_service_says_its_runtime_and_refuses_one_that_cannot_run(
     )
     assert done.returncode == 2
     assert "runtime onnxruntime runs float32 only" in done.stderr
+
+
+def test_warming_up_makes_both_graphs_before_the_first_frame() -> None:
+    model = load_weights(DEFAULT_WEIGHTS)
+    detector = Detector(model, precision="fp32", runtime="onnxruntime")
+    detector.warm_up(160, 120)
+    assert list(detector.graphs) == [(120, 160)]
+    assert isinstance(detector.crop_graph, OnnxGraph)
+    frame = _rendered(160, 120, 3)
+    reference = Detector(model, precision="fp32", runtime="torch")
+    _assert_same(detector.detect(frame), reference.detect(frame))
