@@ -622,6 +622,14 @@ class Detector:
             return export_graph(_Peaks(self.model), (example,), ("images",), ("scores", "boxes"))
         return compile_for_inference(self.model, example)
 
+    def _crop_stage_graph(
+        self, crops: CropNet, windows: torch.Tensor, scales: torch.Tensor
+    ) -> Graph:
+        """The crop stage compiled for any number of windows, in this detector's runtime."""
+        if self.runtime == "onnxruntime":
+            return export_graph(crops, (windows, scales), ("windows", "scales"), ("out",))
+        return compile_crop_stage(crops, windows, scales)
+
     def _refined(
         self, features: Features, found: list[list[Detection]], width: int, height: int
     ) -> list[list[Detection]]:
@@ -685,11 +693,7 @@ class Detector:
         if self.crop_graph is None and self.compiled:
             with self._compiling:
                 if self.crop_graph is None:  # another thread may have made it
-                    self.crop_graph = (
-                        export_graph(crops, (pixels, scales), ("windows", "scales"), ("out",))
-                        if self.runtime == "onnxruntime"
-                        else compile_crop_stage(crops, pixels, scales)
-                    )
+                    self.crop_graph = self._crop_stage_graph(crops, pixels, scales)
         out = (crops if self.crop_graph is None else self.crop_graph)(pixels, scales)
         out = out.float().numpy()
         second = 1.0 / (1.0 + np.exp(-out[:, 0].astype(np.float64)))

@@ -112,17 +112,16 @@ def export_graph(
     """``module`` traced on ``example`` into ONNX, any batch size along the first axis,
     in a session with this process's torch thread count.
 
-    As with ``model.compile_for_inference``, the trace keeps ``example``'s height and
-    width wherever the module's arithmetic depends on them (the first stage's padding),
-    so a first-stage graph serves only frames of that size. The exporter is the
-    TorchScript-based one (``dynamo=False``): the dynamo exporter needs ``onnxscript``
-    and compiles for far longer.
+    Only the first axis is dynamic: the graph's inputs keep ``example``'s other sides,
+    so a first-stage graph serves only frames of that size, as a traced one does
+    (``model.compile_for_inference``). The exporter is the TorchScript-based one
+    (``dynamo=False``), deprecated as TorchScript is; its successor needs
+    ``onnxscript``, and the pinned torch keeps this one.
     """
     buffer = io.BytesIO()
     with _EXPORTING, warnings.catch_warnings():
         warnings.simplefilter("ignore", torch.jit.TracerWarning)  # the size checks, fixed
         warnings.simplefilter("ignore", DeprecationWarning)  # the TorchScript exporter
-        warnings.simplefilter("ignore", FutureWarning)
         torch.onnx.export(
             module.eval(),
             example,
