@@ -143,18 +143,9 @@ def over_http(url: str, budget_s: float) -> dict[str, Any]:
 
 def drone_frame(width: int = 160, height: int = 120) -> np.ndarray:
     """A sim frame with the intruder in view: the env's first frame after a seeded reset."""
-    from shared_schemas.config import EnvConfig
-    from sim_server.env import ChaseEnv
+    from sim_server.env import first_frame
 
-    config = EnvConfig.model_validate(
-        {"camera": {"width": width, "height": height}, "seed": 3, "scenario": "straight"}
-    )
-    env = ChaseEnv(config)
-    try:
-        env.reset()
-        return env.frame()
-    finally:
-        env.close()
+    return first_frame(width, height, seed=3)
 
 
 def alternating(

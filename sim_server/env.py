@@ -616,6 +616,22 @@ class ChaseEnv(gym.Env[np.ndarray, np.ndarray]):
         )
 
 
+def first_frame(
+    width: int, height: int, seed: int, scenario: ScenarioName = ScenarioName.STRAIGHT
+) -> np.ndarray:
+    """The chaser's camera image right after a seeded reset, the intruder in view: a
+    real frame to time or test a detector on without a server."""
+    config = EnvConfig.model_validate(
+        {"camera": {"width": width, "height": height}, "seed": seed, "scenario": scenario}
+    )
+    env = ChaseEnv(config)
+    try:
+        env.reset()
+        return env.frame()
+    finally:
+        env.close()
+
+
 def wire_observation(o: StepOutcome) -> Observation:
     """The observation of a step outcome as it travels (``visible``: a box was observed)."""
     v = o.observation

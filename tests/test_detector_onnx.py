@@ -24,21 +24,7 @@ from detector_service.onnx_graphs import (
 )
 from detector_service.service import DetectorService
 from detector_service.settings import DEFAULT_WEIGHTS, DetectorServerSettings
-from shared_schemas.config import EnvConfig
-from sim_server.env import ChaseEnv
-
-
-def _rendered(width: int, height: int, seed: int) -> np.ndarray:
-    """A sim frame with the intruder in view: the env's first frame after a seeded reset."""
-    config = EnvConfig.model_validate(
-        {"camera": {"width": width, "height": height}, "seed": seed, "scenario": "straight"}
-    )
-    env = ChaseEnv(config)
-    try:
-        env.reset()
-        return env.frame()
-    finally:
-        env.close()
+from sim_server.env import first_frame
 
 
 def _assert_same(mine: list[Detection], theirs: list[Detection]) -> None:
@@ -72,7 +58,7 @@ def test_both_runtimes_find_the_rendered_drone_alike() -> None:
     onnx = Detector(model, precision="fp32", runtime="onnxruntime")
     assert (torch_graphs.runtime, onnx.runtime) == ("torch", "onnxruntime")
     for width, height, seed in ((160, 120, 3), (320, 240, 5)):
-        frame = _rendered(width, height, seed)
+        frame = first_frame(width, height, seed)
         mine = onnx.detect(frame)
         assert mine, f"no drone found at {width}x{height}"  # a box to compare
         _assert_same(mine, torch_graphs.detect(frame))
@@ -110,7 +96,7 @@ def test_threads_sharing_one_detector_get_each_their_own_answer() -> None:
     rng = np.random.default_rng(9)
     sizes = ((120, 160), (240, 320), (100, 150))
     frames = [rng.integers(0, 256, (*size, 3), dtype=np.uint8) for _ in (0, 1) for size in sizes]
-    frames.insert(3, _rendered(160, 120, 3))  # the first four: three sizes and a drone
+    frames.insert(3, first_frame(160, 120, 3))  # the first four: three sizes and a drone
     start = threading.Barrier(4)
 
     def first_use(frame: np.ndarray) -> list[Detection]:
@@ -182,6 +168,6 @@ def test_warming_up_makes_both_graphs_before_the_first_frame() -> None:
     detector.warm_up(160, 120)
     assert list(detector.graphs) == [(120, 160)]
     assert isinstance(detector.crop_graph, OnnxGraph)
-    frame = _rendered(160, 120, 3)
+    frame = first_frame(160, 120, 3)
     reference = Detector(model, precision="fp32", runtime="torch")
     _assert_same(detector.detect(frame), reference.detect(frame))
