@@ -44,6 +44,12 @@ from detector_service.model import (
 from detector_service.onnx_graphs import onnxruntime_installed
 from detector_service.settings import DEFAULT_WEIGHTS
 from shared_schemas.config import OracleNoise
+from shared_schemas.detector import Precision, RequestedRuntime, Runtime
+
+REFERENCE_PRECISION: Precision = "fp32"
+REFERENCE_RUNTIME: Runtime = "torch"
+"""The arithmetic and runtime a card's own figures are in, on every install: float32
+in PyTorch's graphs; ``test_bf16`` and ``test_onnxruntime`` stand beside them."""
 
 SHIPPED_CARD = DEFAULT_WEIGHTS.with_suffix(".json")
 LATENCY_SIZES: tuple[tuple[int, int], ...] = ((160, 120), (320, 240), (640, 480))
@@ -94,7 +100,9 @@ def threshold_sweep(
     The most confident box does not depend on the threshold, only whether it passes;
     so one decode at the lowest threshold tells every row.
     """
-    detector = Detector(load_weights(weights), precision="fp32", runtime="torch")
+    detector = Detector(
+        load_weights(weights), precision=REFERENCE_PRECISION, runtime=REFERENCE_RUNTIME
+    )
     split_data = YoloDataset(data, split)
     lowest = min(thresholds)
     hits: list[tuple[float, bool]] = []  # (top confidence, top box hits), visible frames
@@ -201,7 +209,9 @@ def make_card(
     alarms = next(row["false_alarm_rate"] for row in rule_sweep if row["threshold"] == chosen)
     model = load_weights(weights)
     extra = weights_extra(weights)
-    evaluation = evaluate(weights, data, "test", precision="fp32", runtime="torch")
+    evaluation = evaluate(
+        weights, data, "test", precision=REFERENCE_PRECISION, runtime=REFERENCE_RUNTIME
+    )
     frames = drone_frames(data)
     return {
         "weights": weights.name,
@@ -226,12 +236,12 @@ def make_card(
         },
         "threshold_sweep_val": sweep,
         **({"threshold_sweep_calib": rule_sweep} if rule_split == "calib" else {}),
-        "inference_precision": "fp32",
-        "inference_runtime": "torch",
+        "inference_precision": REFERENCE_PRECISION,
+        "inference_runtime": REFERENCE_RUNTIME,
         "test": evaluation,
         **_without_second_stage(weights, data, model, frames),
         "latency_ms_one_thread": latency_ms(
-            Detector(model, precision="fp32", runtime="torch"), frames=frames
+            Detector(model, precision=REFERENCE_PRECISION, runtime=REFERENCE_RUNTIME), frames=frames
         ),
         **_in_bf16(weights, data, model, frames),
         **_on_onnxruntime(weights, data, model, frames),
@@ -272,15 +282,29 @@ def _without_second_stage(
     if model.refine is not None:
         name = "edge_head"
         evaluation = evaluate(
-            weights, data, "test", edge_head=False, precision="fp32", runtime="torch"
+            weights,
+            data,
+            "test",
+            edge_head=False,
+            precision=REFERENCE_PRECISION,
+            runtime=REFERENCE_RUNTIME,
         )
-        detector = Detector(model, refine=False, precision="fp32", runtime="torch")
+        detector = Detector(
+            model, refine=False, precision=REFERENCE_PRECISION, runtime=REFERENCE_RUNTIME
+        )
     elif model.crops is not None:
         name = "crop_stage"
         evaluation = evaluate(
-            weights, data, "test", crop_stage=False, precision="fp32", runtime="torch"
+            weights,
+            data,
+            "test",
+            crop_stage=False,
+            precision=REFERENCE_PRECISION,
+            runtime=REFERENCE_RUNTIME,
         )
-        detector = Detector(model, crop_stage=False, precision="fp32", runtime="torch")
+        detector = Detector(
+            model, crop_stage=False, precision=REFERENCE_PRECISION, runtime=REFERENCE_RUNTIME
+        )
     else:
         return {}
     return {
@@ -297,11 +321,8 @@ def _in_bf16(
     it would take several times float32's time and say nothing of what is served."""
     if not native_bf16():
         return {"test_bf16": None, "latency_ms_one_thread_bf16": None}
-    evaluation = evaluate(weights, data, "test", precision="bf16")
-    return {
-        "test_bf16": _headline(evaluation),
-        "latency_ms_one_thread_bf16": latency_ms(Detector(model, precision="bf16"), frames=frames),
-    }
+    test, latency = _scored_beside(weights, data, model, frames, "bf16", "auto")
+    return {"test_bf16": test, "latency_ms_one_thread_bf16": latency}
 
 
 def _on_onnxruntime(
@@ -312,12 +333,23 @@ def _on_onnxruntime(
     own figures are PyTorch's graphs, the reference arithmetic on every install."""
     if not onnxruntime_installed():
         return {"test_onnxruntime": None, "latency_ms_one_thread_onnxruntime": None}
-    evaluation = evaluate(weights, data, "test", precision="fp32", runtime="onnxruntime")
-    detector = Detector(model, precision="fp32", runtime="onnxruntime")
-    return {
-        "test_onnxruntime": _headline(evaluation),
-        "latency_ms_one_thread_onnxruntime": latency_ms(detector, frames=frames),
-    }
+    test, latency = _scored_beside(weights, data, model, frames, "fp32", "onnxruntime")
+    return {"test_onnxruntime": test, "latency_ms_one_thread_onnxruntime": latency}
+
+
+def _scored_beside(
+    weights: Path,
+    data: Path,
+    model: CenterNet,
+    frames: dict[tuple[int, int], np.ndarray],
+    precision: Precision,
+    runtime: RequestedRuntime,
+) -> tuple[dict[str, Any], dict[str, float]]:
+    """The test split's headline and the latency in another arithmetic or runtime than
+    the card's reference, at the same threshold."""
+    evaluation = evaluate(weights, data, "test", precision=precision, runtime=runtime)
+    detector = Detector(model, precision=precision, runtime=runtime)
+    return _headline(evaluation), latency_ms(detector, frames=frames)
 
 
 def _headline(evaluation: dict[str, Any]) -> dict[str, Any]:

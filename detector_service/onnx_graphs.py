@@ -55,7 +55,7 @@ def resolve_runtime(requested: RequestedRuntime, precision: Precision, compiled:
     kernels, and PyTorch's bfloat16 graphs were measured faster than its float32 ones
     on a CPU with native bfloat16 (0.58-0.79x); ONNX Runtime was not measured there.
     """
-    if requested == "torch" or (requested == "auto" and (precision == "bf16" or not compiled)):
+    if requested == "torch":
         return "torch"
     problem = None
     if precision == "bf16":
