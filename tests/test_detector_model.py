@@ -721,7 +721,10 @@ def test_bf16_autocast_trains_repeatably_and_saves_float32(
 
 
 def _planned_1000_steps(data: Path, tmp_path: Path, max_minutes: float) -> TrainDetectorConfig:
-    """500 epochs of the tiny dataset's 2 steps each, under a time limit for a fake clock."""
+    """500 epochs of the tiny dataset's 2 steps each, under a time limit for a fake clock.
+
+    The clock is fake, so the steps' own cost tells nothing: a network a few channels
+    wide on 64x48 crops of frames decoded up front keeps the thousand steps to seconds."""
     return TrainDetectorConfig(
         data=data,
         out=tmp_path / "det.pt",
@@ -730,7 +733,9 @@ def _planned_1000_steps(data: Path, tmp_path: Path, max_minutes: float) -> Train
         threads=1,
         max_minutes=max_minutes,
         evaluate_val=False,
-        crop=None,
+        crop=(64, 48),
+        cache_frames=True,
+        model=DetectorConfig(channels=(4, 4, 8, 8), head_channels=8),
     )
 
 

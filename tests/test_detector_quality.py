@@ -11,7 +11,7 @@ import argparse
 import json
 import math
 import shlex
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from detector_service.card import SHIPPED_CARD, detector_noise, oracle_noise
-from detector_service.cpu import BF16_CPU_FLAGS, native_bf16
+from detector_service.cpu import BF16_CPU_FLAGS, RequestedPrecision, native_bf16
 from detector_service.dataset import DatasetConfig, generate
 from detector_service.evaluation import evaluate
 from detector_service.local_server import LocalDetectorServer
@@ -28,6 +28,7 @@ from detector_service.settings import DEFAULT_WEIGHTS
 from detector_service.train import add_arguments
 from detector_service.train_crops import add_arguments as add_crops_arguments
 from shared_schemas.config import EnvConfig, TrackHysteresis
+from shared_schemas.detector import RequestedRuntime
 from sim_server.env import ChaseEnv
 from trainer_client.box_sources import DetectorBoxes, SimFrames
 from trainer_client.local_server import LocalSimServer
@@ -83,6 +84,36 @@ def fresh_frames(tmp_path_factory: pytest.TempPathFactory, card: dict) -> Path:
     fresh = {"out": out, "seed": FRESH_SEED, "train": 0, "val": 0, "test": FRESH_FRAMES, "calib": 0}
     generate(DatasetConfig.model_validate({**card["dataset"], **fresh}))
     return out
+
+
+FreshReport = Callable[..., dict[str, Any]]
+
+
+@pytest.fixture(scope="module")
+def fresh_report(fresh_frames: Path) -> FreshReport:
+    """The shipped weights' report on the fresh frames, each evaluation run once: what
+    ``auto`` resolves to is kept under that precision and runtime too, so a test that
+    names them explicitly (float32 on ONNX Runtime, on a CPU without native bfloat16)
+    reuses the 400 frames' pass instead of running it again."""
+    reports: dict[tuple[str, str], dict[str, Any]] = {}
+
+    def report(
+        precision: RequestedPrecision = "auto", runtime: RequestedRuntime = "auto"
+    ) -> dict[str, Any]:
+        if (precision, runtime) not in reports:
+            done = evaluate(
+                DEFAULT_WEIGHTS,
+                fresh_frames,
+                "test",
+                threads=1,
+                precision=precision,
+                runtime=runtime,
+            )
+            reports[precision, runtime] = done
+            reports[done["inference_precision"], done["inference_runtime"]] = done
+        return reports[precision, runtime]
+
+    return report
 
 
 def test_shipped_weights_are_small_and_match_their_card(card: dict) -> None:
@@ -177,8 +208,8 @@ def test_card_command_repeats_the_recorded_crop_stage(card: dict) -> None:
     assert str(args["out"]) == f"detector_service/weights/{DEFAULT_WEIGHTS.name}"
 
 
-def test_detection_rate_on_fresh_frames(fresh_frames: Path, card: dict) -> None:
-    report = evaluate(DEFAULT_WEIGHTS, fresh_frames, "test", threads=1)
+def test_detection_rate_on_fresh_frames(fresh_report: FreshReport, card: dict) -> None:
+    report = fresh_report()
     assert report["visible_frames"] >= 0.8 * FRESH_FRAMES
     assert report["detection_rate"] >= DETECTION_RATE_FLOOR, report
     assert report["detection_rate"] >= card["test"]["detection_rate"] - CARD_MARGIN, report
@@ -196,15 +227,14 @@ def test_detection_rate_on_fresh_frames(fresh_frames: Path, card: dict) -> None:
     reason=f"needs a CPU with native bfloat16 ({' or '.join(BF16_CPU_FLAGS)}): elsewhere "
     "auto serves float32, and emulated bfloat16 takes minutes over these frames",
 )
-def test_bfloat16_boxes_the_drones_float32_boxes(fresh_frames: Path) -> None:
+def test_bfloat16_boxes_the_drones_float32_boxes(fresh_report: FreshReport) -> None:
     """``auto`` serves the convolutions in bfloat16 where the CPU has it natively; on
     the same fresh frames it must find what float32 finds (on the card's test split:
     1 583 drones against 1 582 of 1 793, at the same threshold). Where bfloat16 is
     emulated it is never served (``auto`` takes float32), and over these frames it took
     115 s against the whole suite's 13 min on an AVX2-only CPU; the unit tests of
     ``test_detector_model.py`` still run the bfloat16 detector there."""
-    fp32 = evaluate(DEFAULT_WEIGHTS, fresh_frames, "test", threads=1, precision="fp32")
-    bf16 = evaluate(DEFAULT_WEIGHTS, fresh_frames, "test", threads=1, precision="bf16")
+    fp32, bf16 = fresh_report("fp32"), fresh_report("bf16")
     assert (fp32["inference_precision"], bf16["inference_precision"]) == ("fp32", "bf16")
     drones = fp32["visible_frames"]
     assert abs(bf16["misses"]["found"] - fp32["misses"]["found"]) <= 0.01 * drones, (fp32, bf16)
@@ -214,14 +244,11 @@ def test_bfloat16_boxes_the_drones_float32_boxes(fresh_frames: Path) -> None:
     assert abs(alarms[0] - alarms[1]) <= 1, alarms
 
 
-def test_onnxruntime_boxes_the_drones_torch_boxes(fresh_frames: Path) -> None:
+def test_onnxruntime_boxes_the_drones_torch_boxes(fresh_report: FreshReport) -> None:
     """``auto`` runs float32 on ONNX Runtime where it is installed; on the same fresh
     frames it must find what PyTorch's graphs find (on the card's test split: the same
     1 582 drones and misses, the mean IoU equal to 1e-5)."""
-    mine = evaluate(
-        DEFAULT_WEIGHTS, fresh_frames, "test", 1, precision="fp32", runtime="onnxruntime"
-    )
-    theirs = evaluate(DEFAULT_WEIGHTS, fresh_frames, "test", 1, precision="fp32", runtime="torch")
+    mine, theirs = fresh_report("fp32", "onnxruntime"), fresh_report("fp32", "torch")
     assert (mine["inference_runtime"], theirs["inference_runtime"]) == ("onnxruntime", "torch")
     assert sum(abs(mine["misses"][k] - theirs["misses"][k]) for k in mine["misses"]) <= 2
     assert mine["mean_iou"] == pytest.approx(theirs["mean_iou"], abs=1e-3)
