@@ -2,8 +2,8 @@
 precision, recall and mean IoU, with the breakdowns of the model card.
 
 ``chaser detector evaluate --data D [--weights W] [--split test] [--threshold T]``
-prints the whole report as JSON: every figure of the card and the README's tables of
-the detector comes from it (or from the card, which calls ``evaluate``).
+prints the whole report as JSON: every figure of the card and the detector's tables
+(the README, docs/detector.md) comes from it (or from the card, which calls ``evaluate``).
 """
 
 from __future__ import annotations

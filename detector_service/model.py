@@ -368,7 +368,7 @@ def compile_crop_stage(
     Why: one window is ~20 small ops, and eager PyTorch's overhead per op, with the
     weights reordered for oneDNN on every call, is a large share of a window's time
     (one window: 0.46-0.54 against 0.64 ms eagerly in bfloat16, 0.68-0.78 against 1.08
-    in float32; README, "Detector latency"). Nothing in its forward
+    in float32; docs/detector.md, "Detector latency"). Nothing in its forward
     depends on the window count, so one trace serves every count (tested).
     """
     channels_last = copy.deepcopy(crops).eval()

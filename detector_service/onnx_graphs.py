@@ -5,7 +5,7 @@ PyTorch's on this network's small maps. PyTorch sends a 3x3 convolution at batch
 oneDNN only when its input holds more than 20 480 values, and the rest (10 of the first
 stage's 14 convolutions, 5 of the crop stage's 7) to its slow im2col path, which took
 half the graph's time in a profile. Side by side on an AVX2-only AMD EPYC, one
-thread, the frozen TorchScript graphs against these (README, "Detector latency"):
+thread, the frozen TorchScript graphs against these (docs/detector.md, "Detector latency"):
 the first stage 1.14 against 1.82 ms on a 160x120 frame, the crop stage 0.45
 against 0.80 ms a window, with the same outputs to 1e-5 px. In bfloat16 the
 TorchScript graphs stay (``resolve_runtime``): ONNX Runtime's CPU kernels are float32.

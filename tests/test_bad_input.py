@@ -1,7 +1,7 @@
 """Bad input the API tests do not already send, and the 5xx the fuzzer found, pinned.
 
 Against real servers on free loopback ports (a sim server with default
-limits, a detector service with a freshly initialised model). The README's bad-input
+limits, a detector service with a freshly initialised model). docs/hardening.md's bad-input
 table names the test behind each row; most rows are in ``test_api.py`` and
 ``test_detector_service.py``, these add deep nesting, huge bodies at the default
 limits, nested unknown fields, slow clients, and the fuzzer's finds:

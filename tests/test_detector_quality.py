@@ -150,8 +150,9 @@ def test_shipped_threshold_is_set_on_the_calibration_split(card: dict) -> None:
 def test_shipped_weights_are_trained_from_scratch_with_textures(card: dict) -> None:
     """Two networks (``make detector``): the first stage from scratch, no ``--init``
     weights, textures in the data, in under an hour; the crop stage over it in under 20
-    minutes. Both took 67 minutes on the record's machine in its slow state, over the
-    issue's hour, as the README's model card says."""
+    minutes. On the record's machine, in its slow state for the first, they took 50 and
+    2.7 + 8.8 minutes: over the issue's "well under an hour", as docs/detector.md's model
+    card says."""
     assert card["dataset"]["texture_prob"] > 0
     assert "--init" not in card["command"] and card["init"] is None
     assert card["train"]["init"] is None

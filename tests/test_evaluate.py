@@ -30,13 +30,13 @@ from trainer_client.pid import PIDController
 from trainer_client.policy import SHIPPED_POLICY, PolicyError, load_policy
 
 # The shipped policy must track at least this well where the PID does (short check;
-# the README's results table has the full evaluation).
+# docs/results.md has the full evaluation).
 SHIPPED_MIN_ACCURACY = 0.9
 DRONE_DETECTION_FLOOR = 0.8
 """Of a 60-step PID chase in detector mode at 320x240, the frames where the shipped
 detector's box matches the drone's own pixels: measured 100 % (against the hull box
 67.8 %), 12 m behind, with the detector's track on (its default; their first stage
-alone: 89.1 and 61.4 %, the weights before it 91.5 and 67.8 %); the README's
+alone: 89.1 and 61.4 %, the weights before it 91.5 and 67.8 %); docs/results.md's
 detector-mode table has 96.2-98.3 % on the six scenarios flown 9-10 m behind, with the
 first stage alone."""
 

@@ -1,6 +1,6 @@
 """Faults the trainer tests do not already cover: a restarted sim, a killed write, a full disk.
 
-Already covered elsewhere (the README's faults table points there): a sim server
+Already covered elsewhere (docs/hardening.md's faults table points there): a sim server
 killed for good mid-training (``test_trainer.py::test_training_survives_a_sim_server_dying``),
 killed and back for a vector env (``..._moves_envs_off_a_dead_server_and_back``), the
 trainer killed and resumed (``..._killed_training_resumes_to_the_planned_step_count``),

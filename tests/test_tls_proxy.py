@@ -1,6 +1,6 @@
 """TLS across hosts through a reverse proxy: real nginx in front of a real sim server.
 
-The README's recipe, run: ``openssl`` makes a self-signed certificate for
+docs/deployment.md's recipe, run: ``openssl`` makes a self-signed certificate for
 ``localhost``, nginx (Debian's ``nginx-light``, installed by ``.ci/run``) terminates
 TLS on a loopback port and proxies to a sim server holding the token, under a path
 prefix. The trainer's client talks ``https://`` to it, verifying the certificate
