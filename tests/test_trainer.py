@@ -223,6 +223,66 @@ def test_ddpg_bootstraps_on_truncation_not_on_termination() -> None:
     assert loss == pytest.approx(np.mean((q - np.array([8.0, 3.0])) ** 2), rel=1e-5)
 
 
+def _textbook_update(agent: DDPG, batch: tuple[np.ndarray, ...]) -> None:
+    """DDPG's update written plainly (Lillicrap et al. 2016, with this project's loss
+    scaling): the actor's loss backpropagated through a critic that keeps its grads, and
+    the targets moved one tensor at a time."""
+    cfg = agent.config
+    s, a, r, s2, terminated = (torch.as_tensor(x, dtype=torch.float32) for x in batch)
+    with torch.no_grad():
+        y = cfg.reward_scale * (r + cfg.reward_offset) + cfg.gamma * (
+            1.0 - terminated
+        ) * agent.critic_target(s2, agent.actor_target(s2))
+    critic_loss = torch.nn.functional.mse_loss(agent.critic(s, a), y)
+    agent.critic_opt.zero_grad(set_to_none=True)
+    critic_loss.backward()
+    torch.nn.utils.clip_grad_norm_(agent.critic.parameters(), cfg.grad_clip)
+    agent.critic_opt.step()
+    mu = agent.actor(s)
+    q = agent.critic(s, mu)
+    actor_loss = -q.mean() / q.abs().mean().detach().clamp_min(1e-6)
+    actor_loss = actor_loss + cfg.residual_penalty * mu.pow(2).sum(dim=1).mean()
+    agent.actor_opt.zero_grad(set_to_none=True)
+    actor_loss.backward()
+    torch.nn.utils.clip_grad_norm_(agent.actor.parameters(), cfg.grad_clip)
+    agent.actor_opt.step()
+    with torch.no_grad():
+        for target, source in (
+            (agent.actor_target, agent.actor),
+            (agent.critic_target, agent.critic),
+        ):
+            for t, p in zip(target.parameters(), source.parameters(), strict=True):
+                t.lerp_(p, cfg.tau)
+
+
+def test_ddpg_update_is_the_textbook_update_bit_for_bit() -> None:
+    """``DDPG.update`` skips the critic's weight gradients in the actor's backward pass
+    and moves each target network in one call; after 20 updates every tensor of both
+    networks, their targets and the optimisers' moments equals the plain update's."""
+    torch.set_num_threads(1)
+    rng = np.random.default_rng(0)
+    buffer = ReplayBuffer(1_000, (5, 8), 4)
+    n = 1_000
+    buffer.add(
+        rng.random((n, 5, 8)),
+        rng.uniform(-1, 1, (n, 4)),
+        rng.random(n),
+        rng.random((n, 5, 8)),
+        (rng.random(n) < 0.1).astype(np.float32),
+    )
+    torch.manual_seed(0)
+    fast = DDPG(DDPGConfig(hidden=[32, 32]), history=5)
+    torch.manual_seed(0)
+    plain = DDPG(DDPGConfig(hidden=[32, 32]), history=5)
+    for _ in range(20):
+        batch = buffer.sample(32, rng)
+        fast.update(batch)
+        _textbook_update(plain, batch)
+    assert all(p.requires_grad for p in fast.critic.parameters())  # given back
+    assert _flat(fast.state_dict() | {"updates": 0}) == _flat(plain.state_dict() | {"updates": 0})
+    assert fast.updates == 20
+
+
 # ---- checkpoints and resume -----------------------------------------------------------
 
 

@@ -138,14 +138,21 @@ class DDPG:
             return {"critic_loss": critic_loss.item() / cfg.reward_scale**2}
 
         mu = self.actor(s)
-        q = self.critic(s, mu)
-        if cfg.base_controller == "none":
-            actor_loss = -q.mean()
-        else:
-            actor_loss = -q.mean() / q.abs().mean().detach().clamp_min(1e-6)
-            actor_loss = actor_loss + cfg.residual_penalty * mu.pow(2).sum(dim=1).mean()
-        self.actor_opt.zero_grad(set_to_none=True)
-        actor_loss.backward()
+        # The actor's loss flows back through the critic to μ only: the critic's own
+        # weight gradients would be thrown away by its next zero_grad, so they are not
+        # computed (the same updates, bit for bit, in fewer matrix products).
+        self.critic.requires_grad_(False)
+        try:
+            q = self.critic(s, mu)
+            if cfg.base_controller == "none":
+                actor_loss = -q.mean()
+            else:
+                actor_loss = -q.mean() / q.abs().mean().detach().clamp_min(1e-6)
+                actor_loss = actor_loss + cfg.residual_penalty * mu.pow(2).sum(dim=1).mean()
+            self.actor_opt.zero_grad(set_to_none=True)
+            actor_loss.backward()
+        finally:
+            self.critic.requires_grad_(True)
         nn.utils.clip_grad_norm_(self.actor.parameters(), cfg.grad_clip)
         self.actor_opt.step()
 
@@ -159,9 +166,8 @@ class DDPG:
 
     @torch.no_grad()
     def _soft_update(self, target: nn.Module, source: nn.Module) -> None:
-        tau = self.config.tau
-        for t, p in zip(target.parameters(), source.parameters(), strict=True):
-            t.lerp_(p, tau)
+        """θ' ← θ' + τ (θ − θ'), every tensor of the network in one call."""
+        torch._foreach_lerp_(list(target.parameters()), list(source.parameters()), self.config.tau)
 
     def state_dict(self) -> dict[str, Any]:
         return {
