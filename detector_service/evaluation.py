@@ -207,6 +207,7 @@ def evaluate(
     weights: Path | str,
     dataset_dir: Path | str,
     split: str = "test",
+    *,
     threshold: float | None = None,
     threads: int | None = None,
     edge_head: bool = True,
@@ -218,7 +219,9 @@ def evaluate(
     (the boxes snapped by the weights' edge head unless ``edge_head`` is False, and
     looked at again by their crop stage unless ``crop_stage`` is False), in
     ``precision``'s arithmetic on ``runtime`` (``Detector``; ``inference_precision``
-    and ``inference_runtime`` say which ran).
+    and ``inference_runtime`` say which ran). Everything after ``split`` is by name: a
+    threshold and a thread count are both numbers, and one passed for the other
+    scores a run nobody asked for.
 
     * precision / recall: every detection above the threshold, greedily matched at
       IoU >= 0.5 (a split with no detections has precision ``None``);
@@ -368,12 +371,12 @@ def run(args: argparse.Namespace) -> int:
                 args.weights,
                 args.data,
                 args.split,
-                args.threshold,
-                args.threads,
-                args.edge_head,
-                args.crop_stage,
-                args.precision,
-                args.runtime,
+                threshold=args.threshold,
+                threads=args.threads,
+                edge_head=args.edge_head,
+                crop_stage=args.crop_stage,
+                precision=args.precision,
+                runtime=args.runtime,
             )
         # unreadable weights, a split that is not there, onnxruntime where it cannot run
         except (DetectorError, RuntimeUnavailable) as exc:

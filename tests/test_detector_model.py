@@ -366,7 +366,7 @@ def test_the_evaluate_command_prints_and_writes_the_report(
     assert printed == json.loads(out.read_text())
     assert printed["split"] == "test" and printed["threshold"] == 0.2
     assert printed["visible_frames"] == 4
-    assert printed == evaluate(DEFAULT_WEIGHTS, tiny_dataset, "test", 0.2, 1) | {
+    assert printed == evaluate(DEFAULT_WEIGHTS, tiny_dataset, "test", threshold=0.2, threads=1) | {
         "ms_per_frame": printed["ms_per_frame"]
     }
     assert evaluate_main([*args[:2], "--threshold", "1.5"]) == 2
