@@ -83,6 +83,20 @@ def test_shipped_policy_and_pid_fly_the_same_episodes(sim: str, tmp_path: Path) 
     assert len(list((out / "traces").glob("*.npz"))) == 4
 
 
+def test_json_output_is_json_alone_when_eval_starts_its_own_sim(tmp_path: Path) -> None:
+    """Without ``--sim`` the command starts a sim server on loopback and says so, on
+    stderr: with ``--json`` its stdout is the JSON and nothing else, for a pipe."""
+    path = tmp_path / "line.json"
+    waypoints = [{"t": 0, "x": 30, "y": 0, "z": 10}, {"t": 3, "x": 45, "y": 0, "z": 10}]
+    path.write_text(json.dumps({"waypoints": waypoints}))
+    cmd = [sys.executable, "-m", "chaser", "eval", "--policy", "pid", "--json", "--no-frames"]
+    cmd += ["--scenario", f"custom:{path}", "--out", str(tmp_path / "eval")]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300, check=False)
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
+    assert set(json.loads(done.stdout)) == {"pid"}
+    assert "no --sim given: starting a sim server on loopback" in done.stderr
+
+
 def test_custom_trajectory_from_json(sim: str, tmp_path: Path) -> None:
     path = tmp_path / "square.json"
     waypoints = [
@@ -103,7 +117,7 @@ def test_custom_trajectory_from_json(sim: str, tmp_path: Path) -> None:
 
 def test_bad_scenario_and_missing_detector_are_clear_errors(sim: str, tmp_path: Path) -> None:
     done = _eval(sim, tmp_path / "a", "--policy", "pid", "--scenario", "loop_the_loop")
-    assert done.returncode == 2 and "loop_the_loop" in done.stdout
+    assert done.returncode == 2 and "loop_the_loop" in done.stderr
     with pytest.raises(EvalError, match="detector"):
         resolve_scenarios(EvalConfig(sims=[sim], obs="detector", scenarios=["straight"]))
     bad = tmp_path / "bad.json"
@@ -133,7 +147,7 @@ def test_the_track_reaches_the_envs_detector_link(sim: str, tmp_path: Path) -> N
     link = resolve_scenarios(off)[0].env.detector
     assert (link.url, link.track.enabled) == (url, False)
     done = _eval(sim, tmp_path / "a", "--policy", "pid", "--track-fraction", "1.5")
-    assert done.returncode == 2 and "threshold_fraction" in done.stdout
+    assert done.returncode == 2 and "threshold_fraction" in done.stderr
 
 
 def test_policy_files_are_checked(tmp_path: Path) -> None:

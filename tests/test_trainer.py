@@ -367,7 +367,7 @@ def test_killed_training_resumes_to_the_planned_step_count(
     again = subprocess.run(
         _train_cmd(out, servers, planned), capture_output=True, text=True, timeout=120, check=False
     )
-    assert again.returncode == 2 and "--resume" in again.stdout
+    assert again.returncode == 2 and "--resume" in again.stderr
 
 
 def test_training_survives_a_sim_server_dying_and_takes_it_back(

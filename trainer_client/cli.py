@@ -130,7 +130,7 @@ def sim_urls(spec: str | None) -> Iterator[list[str]]:
         return
     from trainer_client.local_server import LocalSimServer
 
-    print("no --sim given: starting a sim server on loopback")
+    print("no --sim given: starting a sim server on loopback", file=sys.stderr)
     with LocalSimServer() as url:
         yield [url]
 
@@ -165,7 +165,7 @@ def detector_url(spec: str | None, obs: str) -> Iterator[str | None]:
     from detector_service.local_server import LocalDetectorServer
     from detector_service.settings import DEFAULT_WEIGHTS
 
-    print("no --detector given: starting a detector service on loopback")
+    print("no --detector given: starting a detector service on loopback", file=sys.stderr)
     with LocalDetectorServer(DEFAULT_WEIGHTS) as url:
         yield url
 
@@ -181,7 +181,7 @@ def _train(args: argparse.Namespace) -> int:
     try:
         env = TrainerSettings.from_env()
     except ValidationError as exc:
-        print(f"chaser train: {exc}")
+        print(f"chaser train: {exc}", file=sys.stderr)
         return 2
     config_file = args.config or env.config
     base = json.loads(Path(config_file).read_text()) if config_file else {}
@@ -213,7 +213,7 @@ def _train(args: argparse.Namespace) -> int:
                 wait_s=args.sims_wait if args.sims_wait is not None else env.sims_wait_s,
             )
         except DiscoveryError as exc:
-            print(f"chaser train: {exc}")
+            print(f"chaser train: {exc}", file=sys.stderr)
             return 2
         print(f"training against {len(found)} sim server(s): {', '.join(found)}", file=sys.stderr)
     with sim_urls(",".join(found) or None) as urls:
@@ -221,7 +221,7 @@ def _train(args: argparse.Namespace) -> int:
         try:
             summary = run(config, resume=args.resume)
         except RunExists as exc:
-            print(f"chaser train: {exc}")
+            print(f"chaser train: {exc}", file=sys.stderr)
             return 2
         except CheckpointError as exc:  # a full disk: say so; what is on disk is whole
             print(
@@ -261,7 +261,7 @@ def _eval(args: argparse.Namespace) -> int:
         try:
             metrics = evaluate(EvalConfig.model_validate({**fields, "sims": urls}))
         except (ValidationError, EvalError, PolicyError) as exc:
-            print(f"chaser eval: {exc}")
+            print(f"chaser eval: {exc}", file=sys.stderr)
             return 2
     per_scenario = {name: entry["scenarios"] for name, entry in metrics["controllers"].items()}
     if args.json:
@@ -302,13 +302,16 @@ def _fly(args: argparse.Namespace) -> int:
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     if args.camera and args.sim:
-        print("chaser fly: give --camera or --sim, not both")
+        print("chaser fly: give --camera or --sim, not both", file=sys.stderr)
         return 2
     if args.camera and not args.detector:
-        print("chaser fly: --camera needs --detector (a detector service URL)")
+        print("chaser fly: --camera needs --detector (a detector service URL)", file=sys.stderr)
         return 2
     if not args.camera and not args.sim:
-        print("chaser fly: give --sim URL (the sim's vehicle) or --camera DEVICE --detector URL")
+        print(
+            "chaser fly: give --sim URL (the sim's vehicle) or --camera DEVICE --detector URL",
+            file=sys.stderr,
+        )
         return 2
     try:
         config = BridgeConfig(
@@ -331,9 +334,9 @@ def _fly(args: argparse.Namespace) -> int:
             frames: FrameSource = CameraFrames(args.camera)
             source = DetectorBoxes(frames, args.detector, track=track)
     except (ValidationError, PolicyError, BoxSourceError) as exc:
-        print(f"chaser fly: {exc}")
+        print(f"chaser fly: {exc}", file=sys.stderr)
         return 2
-    print(f"flying {controller.name} on {args.mavlink}, boxes from {source.name}")
+    print(f"flying {controller.name} on {args.mavlink}, boxes from {source.name}", file=sys.stderr)
     report = Bridge(config, controller, env, source).fly()
     print(report.model_dump_json(indent=2))
     return 0 if report.reason in ("duration", "interrupted") else 1

@@ -13,6 +13,7 @@ import argparse
 import contextlib
 import json
 import shutil
+import sys
 from pathlib import Path
 
 from trainer_client.local_server import LocalSimServer
@@ -57,7 +58,7 @@ def main(args: argparse.Namespace) -> int:
         try:
             metrics = evaluate(config)
         except (EvalError, PolicyError) as exc:
-            print(f"chaser demo: {exc}")
+            print(f"chaser demo: {exc}", file=sys.stderr)
             return 2
     print_summary({n: e["scenarios"] for n, e in metrics["controllers"].items()})
     print(f"report: {metrics['report']} (and report.html beside it)")
