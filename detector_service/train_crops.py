@@ -233,6 +233,7 @@ def train_crops(config: TrainCropsConfig) -> dict[str, Any]:
                 "seconds": round(extracted_s, 1),
             }
         ),
+        file=sys.stderr,  # progress, as ``chaser detector train``'s: stdout is the summary
         flush=True,
     )
     net = CropNet(config.stage).to(memory_format=torch.channels_last)  # type: ignore[call-overload]
@@ -303,7 +304,7 @@ def _fit(
         done = max(min(per_epoch, step - epoch * per_epoch), 1)
         final = {name: round(value / done, 4) for name, value in sums.items()}
         epoch_losses.append(final["loss"])
-        print(json.dumps({"epoch": epoch, "step": step, **final}), flush=True)
+        print(json.dumps({"epoch": epoch, "step": step, **final}), file=sys.stderr, flush=True)
         if step == steps:
             break
     net.eval()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -283,7 +284,7 @@ def test_peak_windows_hold_the_peaks_and_jittered_drones(drones: Path) -> None:
 
 
 def test_train_crops_keeps_the_first_stage_and_adds_the_second(
-    drones: Path, tmp_path: Path
+    drones: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     torch.manual_seed(0)
     first = tmp_path / "first.pt"
@@ -302,6 +303,11 @@ def test_train_crops_keeps_the_first_stage_and_adds_the_second(
     summary = train_crops(config)
     losses = summary["epoch_losses"]
     assert len(losses) == 30 and losses[-1] < 0.7 * losses[0]
+    printed = capsys.readouterr()  # progress on stderr: the command's stdout is its summary
+    assert printed.out == ""
+    progress = [json.loads(line) for line in printed.err.splitlines() if line.startswith("{")]
+    assert [row["epoch"] for row in progress[1:]] == list(range(30))
+    assert progress[0]["windows"] == summary["windows"]
     before, after = load_weights(first).state_dict(), load_weights(out).state_dict()
     for name, value in before.items():
         assert torch.equal(value, after[name]), name
