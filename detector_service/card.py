@@ -281,32 +281,27 @@ def _without_second_stage(
     ``--no-crop-stage`` trades for its lower latency (at the weights' threshold)."""
     if model.refine is not None:
         name = "edge_head"
-        evaluation = evaluate(
-            weights,
-            data,
-            "test",
-            edge_head=False,
-            precision=REFERENCE_PRECISION,
-            runtime=REFERENCE_RUNTIME,
-        )
-        detector = Detector(
-            model, refine=False, precision=REFERENCE_PRECISION, runtime=REFERENCE_RUNTIME
-        )
     elif model.crops is not None:
         name = "crop_stage"
-        evaluation = evaluate(
-            weights,
-            data,
-            "test",
-            crop_stage=False,
-            precision=REFERENCE_PRECISION,
-            runtime=REFERENCE_RUNTIME,
-        )
-        detector = Detector(
-            model, crop_stage=False, precision=REFERENCE_PRECISION, runtime=REFERENCE_RUNTIME
-        )
     else:
         return {}
+    edge_head, crop_stage = name != "edge_head", name != "crop_stage"  # the one switched off
+    evaluation = evaluate(
+        weights,
+        data,
+        "test",
+        edge_head=edge_head,
+        crop_stage=crop_stage,
+        precision=REFERENCE_PRECISION,
+        runtime=REFERENCE_RUNTIME,
+    )
+    detector = Detector(
+        model,
+        refine=edge_head,
+        crop_stage=crop_stage,
+        precision=REFERENCE_PRECISION,
+        runtime=REFERENCE_RUNTIME,
+    )
     return {
         f"test_without_{name}": _headline(evaluation),
         f"latency_ms_one_thread_without_{name}": latency_ms(detector, frames=frames),
