@@ -283,6 +283,52 @@ def test_ddpg_update_is_the_textbook_update_bit_for_bit() -> None:
     assert fast.updates == 20
 
 
+def _spread_of_actions(term: str, weight: float) -> float:
+    """An actor trained where the best a[0] follows the state's first number; the mean
+    distance of its actions between the pairs its smoothness term looks at."""
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+    n = 2_000
+    s = rng.random((n, 5, 8)).astype(np.float32)
+    a = rng.uniform(-1, 1, (n, 4)).astype(np.float32)
+    r = -((a[:, 0] - (2 * s[:, -1, 0] - 1)) ** 2)
+    s2 = rng.random((n, 5, 8)).astype(np.float32)  # each step's next state far away
+    buffer = ReplayBuffer(n, (5, 8), 4)
+    buffer.add(s, a, r, s2, np.zeros(n, dtype=np.float32))
+    sigma = 0.3
+    fields = {"temporal": "temporal_smoothness", "spatial": "spatial_smoothness"}
+    cfg = DDPGConfig(
+        hidden=[32, 32],
+        actor_lr=1e-3,
+        reward_scale=1.0,
+        reward_offset=0.0,
+        critic_warmup_updates=100,
+        residual_penalty=0.0,
+        smoothness_sigma=sigma,
+        **{fields[term]: weight},
+    )
+    agent = DDPG(cfg, history=5)
+    for _ in range(400):
+        agent.update(buffer.sample(64, rng))
+    if term == "temporal":
+        other = s2
+    else:
+        scale = agent.actor.scaler.scale.reshape(5, 8).numpy()
+        other = s + sigma * scale * rng.standard_normal(s.shape).astype(np.float32)
+    return float(np.linalg.norm(agent.act(s) - agent.act(other), axis=1).mean())
+
+
+@pytest.mark.parametrize("term", ["temporal", "spatial"])
+def test_each_smoothness_term_draws_the_actions_it_compares_together(term: str) -> None:
+    """CAPS's terms: without them the actor's a[0] follows the state across the
+    compared pairs; with them its actions there come closer by more than half."""
+    torch.set_num_threads(1)
+    free = _spread_of_actions(term, 0.0)
+    smoothed = _spread_of_actions(term, 3.0)
+    assert free > 0.2, free  # the task does make the actions differ
+    assert smoothed < 0.5 * free, (free, smoothed)
+
+
 # ---- checkpoints and resume -----------------------------------------------------------
 
 

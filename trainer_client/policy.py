@@ -71,6 +71,12 @@ class ActorController:
         if self.base is not None:
             self.base.reset(env)
 
+    @property
+    def last_base(self) -> np.ndarray | None:
+        """The base controller's share of the last ``act``'s commands (before the clip);
+        ``None`` without a base or before the first ``act``."""
+        return self._last_base
+
     @torch.no_grad()
     def act(self, states: np.ndarray) -> np.ndarray:
         s = torch.as_tensor(np.asarray(states, dtype=np.float32))
