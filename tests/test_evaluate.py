@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from shared_schemas.config import EnvConfig, OracleNoise, TrackHysteresis
+from sim_server.env import ChaseEnv
 from trainer_client import checkpoint
 from trainer_client.evaluate import (
     EVAL_SEED,
@@ -27,7 +28,7 @@ from trainer_client.evaluate import (
 from trainer_client.local_server import LocalSimServer
 from trainer_client.metrics import EpisodeTrace
 from trainer_client.pid import PIDController
-from trainer_client.policy import SHIPPED_POLICY, PolicyError, load_policy
+from trainer_client.policy import SHIPPED_POLICY, ActorController, PolicyError, load_policy
 
 # The shipped policy must track at least this well where the PID does (short check;
 # docs/results.md has the full evaluation).
@@ -148,6 +149,42 @@ def test_the_track_reaches_the_envs_detector_link(sim: str, tmp_path: Path) -> N
     assert (link.url, link.track.enabled) == (url, False)
     done = _eval(sim, tmp_path / "a", "--policy", "pid", "--track-fraction", "1.5")
     assert done.returncode == 2 and "threshold_fraction" in done.stderr
+
+
+def _forward_steps(policy: ActorController, steps: int = 1_500) -> tuple[float, float]:
+    """Mean change a step of the forward command's two shares, the PID's and the
+    residual's, in m/s, over a seeded varying-speed chase flown in process."""
+    env_config = EnvConfig.model_validate(policy.meta["env"])
+    env = ChaseEnv(env_config.model_copy(update={"scenario": "varying_speed", "max_steps": steps}))
+    try:
+        state, _ = env.reset(seed=EVAL_SEED)
+        policy.reset(0)
+        base, flown = [], []
+        for _ in range(steps):
+            action = policy.act(state[None])[0]
+            assert policy.last_base is not None
+            base.append(policy.last_base[0, 0])
+            flown.append(action[0])
+            state, _, terminated, truncated, _ = env.step(action)
+            if terminated or truncated:
+                break
+    finally:
+        env.close()
+    residual = np.asarray(flown) - np.asarray(base)
+    scale = env_config.action.max_forward_mps
+    pid_share = scale * float(np.abs(np.diff(base)).mean())
+    return pid_share, scale * float(np.abs(np.diff(residual)).mean())
+
+
+def test_the_shipped_residual_moves_the_forward_command_less_than_the_pid() -> None:
+    """A residual whose forward share jumps from step to step makes the velocity loop
+    pitch the chaser, and its camera, back and forth; the PID's climb loop then
+    chatters on the jumping box. The policy shipped before this check (2026-12-13)
+    moved its share 0.39 m/s a step against the PID's 0.15 here and lost the intruder in 5
+    of 10 endurance runs (docs/results.md); the shipped one is trained smooth (CAPS)."""
+    pid_share, residual_share = _forward_steps(load_policy("shipped"))
+    assert pid_share > 0.0
+    assert residual_share < pid_share, (pid_share, residual_share)
 
 
 def test_policy_files_are_checked(tmp_path: Path) -> None:
