@@ -559,3 +559,51 @@ def test_snapshot_choice_takes_every_nth_and_the_last(tmp_path: Path) -> None:
         (tmp_path / "snapshots" / f"policy_{steps:07d}.pt").write_bytes(b"")
     chosen = [p.name for p in snapshots(tmp_path, 4)]
     assert chosen == ["policy_0040000.pt", "policy_0080000.pt", "policy_0100000.pt"]
+
+
+class _TurnAway:
+    """Turns a quarter turn at full yaw rate, then hovers: the intruder leaves the
+    camera's side within a second and never comes back into it."""
+
+    name = "turn-away"
+
+    def __init__(self) -> None:
+        self.steps = 0
+
+    def reset(self, env: int) -> None:
+        self.steps = 0
+
+    def act(self, states: np.ndarray) -> np.ndarray:
+        self.steps += 1
+        yaw = 1.0 if self.steps <= 10 else 0.0  # 90 degrees a second, for 1 s
+        return np.tile([0.0, 0.0, 0.0, yaw], (len(states), 1))
+
+    def value(self, states: np.ndarray, actions: np.ndarray) -> None:
+        del states, actions
+
+
+def test_endurance_runs_tell_a_controller_that_loses_the_intruder(servers: list[str]) -> None:
+    from trainer_client.pid import PIDConfig, PIDController
+    from trainer_client.select import ENDURANCE_LOSS_LIMIT, VALIDATION_SEED, endurance_losses
+
+    pid = PIDController(PIDConfig())
+    kept = endurance_losses(servers, pid, runs=2, seed=VALIDATION_SEED, steps=300)
+    lost = endurance_losses(servers, _TurnAway(), runs=2, seed=VALIDATION_SEED, steps=300)
+    assert len(kept) == len(lost) == 2
+    assert max(kept) < ENDURANCE_LOSS_LIMIT, kept
+    assert min(lost) >= ENDURANCE_LOSS_LIMIT, lost
+
+
+def test_selection_passes_over_a_snapshot_that_lost_an_endurance_run() -> None:
+    from trainer_client.select import choose
+
+    points = [
+        {"steps": 40_000, "accuracy": 0.90, "endurance_longest_loss": 3},
+        {"steps": 80_000, "accuracy": 0.93, "endurance_longest_loss": 19_722},
+        {"steps": 120_000, "accuracy": 0.91, "endurance_longest_loss": 4},
+    ]
+    assert choose(points)["steps"] == 120_000
+    all_lost = [dict(p, endurance_longest_loss=500) for p in points]
+    assert choose(all_lost)["steps"] == 80_000  # none kept it: the most accurate
+    unflown = [{k: v for k, v in p.items() if k != "endurance_longest_loss"} for p in points]
+    assert choose(unflown)["steps"] == 80_000  # no endurance runs: accuracy alone
