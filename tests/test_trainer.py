@@ -607,3 +607,22 @@ def test_selection_passes_over_a_snapshot_that_lost_an_endurance_run() -> None:
     assert choose(all_lost)["steps"] == 80_000  # none kept it: the most accurate
     unflown = [{k: v for k, v in p.items() if k != "endurance_longest_loss"} for p in points]
     assert choose(unflown)["steps"] == 80_000  # no endurance runs: accuracy alone
+
+
+@pytest.mark.parametrize(
+    ("option", "value"), [("--every", "0"), ("--episodes", "0"), ("--endurance", "-1")]
+)
+def test_selection_refuses_a_count_out_of_range(
+    option: str,
+    value: str,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    from trainer_client.select import main
+
+    monkeypatch.setattr("sys.argv", ["select", str(tmp_path), option, value])
+    with pytest.raises(SystemExit) as exit_info:
+        main()
+    assert exit_info.value.code == 2
+    assert option in capsys.readouterr().err

@@ -115,6 +115,9 @@ def main() -> None:
         f"for {ENDURANCE_LOSS_LIMIT} steps is not chosen while another kept it",
     )
     args = parser.parse_args()
+    for name, least in (("every", 1), ("episodes", 1), ("endurance", 0)):
+        if getattr(args, name) < least:
+            parser.error(f"--{name} must be at least {least}, got {getattr(args, name)}")
     paths = snapshots(args.run, args.every)
     if not paths:
         raise SystemExit(f"{args.run} has no snapshots/policy_*.pt")
