@@ -25,7 +25,7 @@ import shutil
 from pathlib import Path
 from typing import Any
 
-from shared_schemas.config import TRAINING_SCENARIOS
+from shared_schemas.config import TRAINING_SCENARIOS, EnvConfig
 from trainer_client.evaluate import ENDURANCE_STEPS, EvalConfig, resolve_scenarios, run_scenario
 from trainer_client.local_server import LocalSimServer
 from trainer_client.metrics import episode_metrics
@@ -33,8 +33,9 @@ from trainer_client.policy import Controller, load_policy
 
 VALIDATION_SEED = 7_770_001
 BEST_NAME = "best_policy.pt"
-ENDURANCE_LOSS_LIMIT = 50
-"""SPEC's endurance target: the intruder is never out of view this many steps running."""
+ENDURANCE_LOSS_LIMIT: int = EnvConfig.model_fields["lost_limit"].default
+"""SPEC's endurance target: the intruder is never out of view this many steps running,
+the env's T_max (``EnvConfig.lost_limit``), where an episode ends by a loss."""
 ENDURANCE_LANES = 9_000
 """Lane base of the endurance runs: the named scenarios take 0, 1000, ... 7000."""
 
@@ -111,7 +112,7 @@ def main() -> None:
         "--endurance",
         type=int,
         default=0,
-        help="endurance runs (30 000 steps) per snapshot; one that loses the intruder "
+        help=f"endurance runs ({ENDURANCE_STEPS} steps) per snapshot; one that loses the intruder "
         f"for {ENDURANCE_LOSS_LIMIT} steps is not chosen while another kept it",
     )
     args = parser.parse_args()
